@@ -1,0 +1,249 @@
+"""Make the tiny synthetic RGB-D sequence that dfslam.py ships with.
+
+A room (the inside of a box) holding four objects of different shapes, each with a procedural
+texture that has real photometric gradients (smooth value noise, stripes, checkers) and fixed
+Lambertian shading, so colour is a function of the surface point alone and is the same from
+every view. Frames are rendered by sphere tracing the analytic signed distance function from a
+pinhole camera moving smoothly (about 1.5-2.5 cm and 1-1.5 degrees a frame).
+
+Written in the Replica layout that NICE-SLAM's preprocessing uses:
+    results/frame000000.png   colour, 8-bit RGB, lossless
+    results/depth000000.png   depth along the optical axis, uint16, metres x 6553.5
+    traj.txt                  one camera-to-world 4x4 a line (16 numbers), OpenCV camera axes
+plus scene.json (intrinsics, depth scale, bound, small CPU settings for dfslam.Config) and
+mesh_gt.ply (marching cubes of the analytic SDF, binary PLY).
+
+    python data/make_tiny.py                       # rebuilds data/tiny exactly
+    python data/make_tiny.py --out /tmp/room --seed 3 --width 320 --height 240 --frames 60
+
+Deterministic: the same arguments give byte-identical files. Uses numpy and scikit-image only.
+"""
+import argparse
+import json
+import os
+
+import imageio.v3 as iio
+import numpy as np
+from skimage import measure
+
+ROOM_MIN = np.array([-1.6, -1.3, 0.0])    # world frame: metres, z up
+ROOM_MAX = np.array([1.6, 1.3, 2.4])
+BOUND_MARGIN = 0.1                        # the SLAM bound is the room plus this margin
+DEPTH_SCALE = 6553.5                      # Replica's uint16 depth scale
+MESH_VOXEL = 0.04                         # marching-cubes spacing of mesh_gt.ply (keeps it small)
+# Small settings for a 2-core CPU, read by dfslam.py from scene.json's "config" (not tuned to
+# this one sequence: the same values are meant for any room make_tiny.py makes).
+CPU_CONFIG = {
+    "param_budget": 1_000_000, "scene_reso_g": 128, "scene_reso_a": 256,
+    "n_strat": 12, "n_surf": 8, "track_pixels": 300, "track_iters": 12, "track_edge": 4,
+    "map_pixels": 800, "map_iters": 15, "map_iters_first": 60, "map_window": 8,
+}
+
+
+# ---- analytic scene ------------------------------------------------------------------------
+def make_objects(rng):
+    """Four objects on the floor near the far (+x) half of the room, jittered by the seed."""
+    j = lambda s: rng.uniform(-s, s)
+    return {
+        "sphere": dict(c=np.array([0.9 + j(.1), 0.55 + j(.1), 0.32]), r=0.32),
+        "box": dict(c=np.array([1.0 + j(.1), -0.6 + j(.1), 0.3]), h=np.array([.25, .3, .3]), r=.03),
+        "torus": dict(c=np.array([0.3 + j(.1), 0.0 + j(.1), 0.12]), R=0.28, r=0.12),
+        "cylinder": dict(c=np.array([1.25 + j(.05), 0.0 + j(.1), 0.55]), r=0.16, h=0.55),
+    }
+
+
+def part_sdfs(p, obj):
+    """Signed distances of each part at points p (N, 3); the room's is positive inside."""
+    q = np.abs(p - obj["box"]["c"]) - obj["box"]["h"] + obj["box"]["r"]
+    box = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0) - obj["box"]["r"]
+    t = p - obj["torus"]["c"]
+    torus = np.hypot(np.hypot(t[:, 0], t[:, 1]) - obj["torus"]["R"], t[:, 2]) - obj["torus"]["r"]
+    c = p - obj["cylinder"]["c"]
+    d = np.stack([np.hypot(c[:, 0], c[:, 1]) - obj["cylinder"]["r"],
+                  np.abs(c[:, 2]) - obj["cylinder"]["h"]], -1)
+    cyl = np.minimum(d.max(-1), 0) + np.linalg.norm(np.maximum(d, 0), axis=-1)
+    sphere = np.linalg.norm(p - obj["sphere"]["c"], axis=-1) - obj["sphere"]["r"]
+    room = np.minimum(p - ROOM_MIN, ROOM_MAX - p).min(-1)
+    return np.stack([room, sphere, box, torus, cyl], -1)          # (N, 5)
+
+
+def scene_sdf(p, obj):
+    return part_sdfs(p, obj).min(-1)
+
+
+def value_noise(p, table, freq):
+    """Smooth 3-D value noise in [0, 1]: a periodic random lattice, smoothstep-interpolated."""
+    g = table.shape[0]
+    x = p * freq
+    i = np.floor(x).astype(int)
+    f = x - i
+    f = f * f * (3 - 2 * f)
+    out = 0.0
+    for corner in np.ndindex(2, 2, 2):
+        o = np.array(corner)
+        w = np.prod(np.where(o, f, 1 - f), axis=-1)
+        idx = (i + o) % g
+        out = out + w * table[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return out
+
+
+def albedo(p, part, n, tables):
+    """Procedural colour (N, 3) in [0, 1] of surface points p, by part and surface normal n."""
+    fbm = lambda q, f: (value_noise(q, tables[0], f) + 0.5 * value_noise(q, tables[1], 2 * f)) / 1.5
+    nz = fbm(p, 2.5)[:, None]
+    col = np.zeros_like(p)
+    pal = lambda a, b, t: a + (b - a) * t
+    wall = (part == 0) & (np.abs(n[:, 2]) < 0.5)
+    floor = (part == 0) & (n[:, 2] >= 0.5)
+    ceil = (part == 0) & (n[:, 2] <= -0.5)
+    stripes = 0.5 + 0.5 * np.sin(2 * np.pi * (p[:, 2] / 0.35 + 0.8 * nz[:, 0]))[:, None]
+    col = np.where(wall[:, None], pal(np.array([.75, .55, .35]), np.array([.25, .45, .7]),
+                                      0.6 * nz + 0.4 * stripes), col)
+    check = ((np.floor(p[:, 0] / 0.3) + np.floor(p[:, 1] / 0.3)) % 2)[:, None]
+    col = np.where(floor[:, None], pal(np.array([.2, .2, .25]), np.array([.85, .8, .7]),
+                                       0.7 * check + 0.3 * nz), col)
+    col = np.where(ceil[:, None], pal(np.array([.6, .6, .6]), np.array([.95, .9, .8]), nz), col)
+    lat = 0.5 + 0.5 * np.sin(2 * np.pi * p[:, 2] / 0.12)[:, None]
+    col = np.where((part == 1)[:, None], pal(np.array([.9, .2, .1]), np.array([.95, .85, .2]),
+                                             lat), col)
+    small = ((np.floor(p / 0.1).sum(-1)) % 2)[:, None]
+    col = np.where((part == 2)[:, None], pal(np.array([.1, .5, .2]), np.array([.8, .9, .6]),
+                                             0.6 * small + 0.4 * nz), col)
+    col = np.where((part == 3)[:, None], pal(np.array([.3, .1, .5]), np.array([.9, .6, .9]),
+                                             fbm(p, 6.0)[:, None]), col)
+    ang = np.arctan2(p[:, 1], p[:, 0])[:, None]
+    col = np.where((part == 4)[:, None], pal(np.array([.1, .3, .6]), np.array([.9, .9, .95]),
+                                             0.5 + 0.5 * np.sin(12 * ang + 3 * nz)), col)
+    return col
+
+
+def normals(p, obj, eps=1e-4):
+    e = np.eye(3) * eps
+    g = np.stack([scene_sdf(p + e[k], obj) - scene_sdf(p - e[k], obj) for k in range(3)], -1)
+    return g / np.linalg.norm(g, axis=-1, keepdims=True)
+
+
+# ---- camera and rendering ------------------------------------------------------------------
+def look(yaw, pitch, roll):
+    """OpenCV camera-to-world rotation (x right, y down, z forward) in a z-up world."""
+    f = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    c, s = np.cos(roll), np.sin(roll)
+    return np.stack([c * r + s * d, -s * r + c * d, f], 1)
+
+
+def trajectory(n):
+    """A smooth walk: ~1.7 cm and ~1.2 degrees a frame, swaying and bobbing, inside the room."""
+    i = np.arange(n, dtype=float)
+    pos = np.stack([-0.9 + 0.015 * i, 0.25 * np.sin(i / 14.0), 1.25 + 0.06 * np.sin(i / 9.0)], 1)
+    yaw = np.deg2rad(25.0 - 1.0 * i + 4.0 * np.sin(i / 11.0))
+    pitch = np.deg2rad(-18.0 + 5.0 * np.sin(i / 13.0))
+    roll = np.deg2rad(3.0 * np.sin(i / 10.0))
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    for k in range(n):
+        poses[k, :3, :3] = look(yaw[k], pitch[k], roll[k])
+        poses[k, :3, 3] = pos[k]
+    return poses
+
+
+def sphere_trace(o, d, obj, steps=160, t_max=12.0):
+    t = np.zeros(len(d))
+    live = np.arange(len(d))                                      # rays still marching
+    for _ in range(steps):
+        s = scene_sdf(o + t[live, None] * d[live], obj)
+        t[live] = np.minimum(t[live] + s, t_max)
+        live = live[np.abs(s) > 1e-6]
+        if len(live) == 0:
+            break
+    return t
+
+
+def render(c2w, K, H, W, obj, tables, ss):
+    """Colour (H, W, 3) averaged over ss x ss sub-pixel rays, depth (H, W) of the centre ray."""
+    fx, fy, cx, cy = K
+    o = c2w[:3, 3]
+
+    def cast(du, dv):
+        v, u = np.meshgrid(np.arange(H) + dv, np.arange(W) + du, indexing="ij")
+        dirs = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
+        dw = dirs @ c2w[:3, :3].T
+        n = np.linalg.norm(dw, axis=-1, keepdims=True)
+        t = sphere_trace(o, dw / n, obj)
+        p = o + t[:, None] * dw / n
+        return p, t / n[:, 0]                                     # z-depth = t / |d| (d_z = 1)
+
+    p, depth = cast(0.0, 0.0)
+    light = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
+    colour = 0.0
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    for du in offs:
+        for dv in offs:
+            q = p if ss == 1 else cast(du, dv)[0]
+            part = part_sdfs(q, obj).argmin(-1)
+            n = normals(q, obj)
+            shade = 0.55 + 0.45 * np.abs(n @ light)
+            colour = colour + albedo(q, part, n, tables) * shade[:, None]
+    colour = colour / ss ** 2
+    return colour.reshape(H, W, 3), depth.reshape(H, W)
+
+
+# ---- files ---------------------------------------------------------------------------------
+def write_ply(path, verts, faces):
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(verts)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    face_rec = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    face_rec["n"], face_rec["i"] = 3, faces
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(verts.astype("<f4").tobytes())
+        f.write(face_rec.tobytes())
+
+
+def gt_mesh(obj, bound):
+    axes = [np.arange(lo, hi + 1e-9, MESH_VOXEL) for lo, hi in bound]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    sdf = scene_sdf(grid.reshape(-1, 3), obj).reshape(grid.shape[:3])
+    verts, faces, _, _ = measure.marching_cubes(sdf, level=0.0, spacing=(MESH_VOXEL,) * 3)
+    return verts + bound[:, 0], faces[:, ::-1]                     # outward-facing winding
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    here = os.path.dirname(os.path.abspath(__file__))
+    ap.add_argument("--out", default=os.path.join(here, "tiny"))
+    ap.add_argument("--seed", type=int, default=0, help="object placement and textures")
+    ap.add_argument("--width", type=int, default=96)
+    ap.add_argument("--height", type=int, default=72)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--ss", type=int, default=2, help="colour supersampling per axis")
+    a = ap.parse_args(argv)
+    rng = np.random.default_rng(a.seed)
+    obj = make_objects(rng)
+    tables = [rng.random((32, 32, 32)) for _ in range(2)]
+    H, W = a.height, a.width
+    fx = fy = 0.75 * W                                             # ~67 degree horizontal view
+    K = (fx, fy, (W - 1) / 2, (H - 1) / 2)                         # pixel centres at integers
+    bound = np.stack([ROOM_MIN - BOUND_MARGIN, ROOM_MAX + BOUND_MARGIN], 1)
+    poses = trajectory(a.frames)
+    os.makedirs(os.path.join(a.out, "results"), exist_ok=True)
+    for k, c2w in enumerate(poses):
+        colour, depth = render(c2w, K, H, W, obj, tables, a.ss)
+        iio.imwrite(os.path.join(a.out, "results", f"frame{k:06d}.png"),
+                    np.round(np.clip(colour, 0, 1) * 255).astype(np.uint8))
+        iio.imwrite(os.path.join(a.out, "results", f"depth{k:06d}.png"),
+                    np.round(depth * DEPTH_SCALE).astype(np.uint16))
+        print(f"frame {k + 1}/{a.frames}", end="\r", flush=True)
+    np.savetxt(os.path.join(a.out, "traj.txt"), poses.reshape(len(poses), 16))
+    scene = {"H": H, "W": W, "fx": K[0], "fy": K[1], "cx": K[2], "cy": K[3],
+             "depth_scale": DEPTH_SCALE, "bound": bound.round(4).tolist(), "config": CPU_CONFIG}
+    with open(os.path.join(a.out, "scene.json"), "w") as f:
+        json.dump(scene, f, indent=1)
+    write_ply(os.path.join(a.out, "mesh_gt.ply"), *gt_mesh(obj, bound))
+    print(f"wrote {a.frames} frames of {W}x{H} to {a.out}")
+
+
+if __name__ == "__main__":
+    main()
