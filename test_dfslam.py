@@ -1,0 +1,406 @@
+"""Tests for dfslam.py: each equation against a slow, obvious computation, the properties the
+paper states, and one end-to-end run on data/tiny.   python -m pytest -q"""
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+import dfslam
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+TINY = os.path.join(HERE, "data", "tiny")
+
+
+# ---- the slow, obvious versions -----------------------------------------------------------
+def slow_trilinear(grid, u, align_corners, border):
+    """One point at a time, eight corners at a time: grid (1, C, D, H, W), u (3,) -> (C,)."""
+    _, C, D, H, W = grid.shape
+    pos = []
+    for coord, size in zip(u.tolist(), (W, H, D)):
+        p = (coord + 1) / 2 * (size - 1) if align_corners else ((coord + 1) * size - 1) / 2
+        pos.append(min(max(p, 0.0), size - 1) if border else p)
+    out = torch.zeros(C, dtype=grid.dtype)
+    x0, y0, z0 = (math.floor(p) for p in pos)
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                x, y, z = x0 + dx, y0 + dy, z0 + dz
+                if 0 <= x < W and 0 <= y < H and 0 <= z < D:
+                    w = ((pos[0] - x0) if dx else (1 - pos[0] + x0)) * \
+                        ((pos[1] - y0) if dy else (1 - pos[1] + y0)) * \
+                        ((pos[2] - z0) if dz else (1 - pos[2] + z0))
+                    out += w * grid[0, :, z, y, x]
+    return out
+
+
+def slow_weights(sdf, beta):
+    """Eq. (2)-(3), one ray and one sample at a time."""
+    R, S = sdf.shape
+    w = torch.zeros_like(sdf)
+    for r in range(R):
+        trans = 1.0
+        for i in range(S):
+            sigma = 1 - math.exp(-beta / (1 + math.exp(beta * sdf[r, i].item())))
+            w[r, i] = sigma * trans
+            trans *= 1 - sigma + 1e-10
+    return w
+
+
+def small_cfg(**kw):
+    base = dict(param_budget=100_000, coeff_reso=16, scene_reso_g=64, scene_reso_a=64,
+                n_strat=12, n_surf=8)
+    return dfslam.Config(**{**base, **kw})
+
+
+# ---- Sec. 3.1: factor grids -----------------------------------------------------------------
+@pytest.mark.parametrize("align_corners,border", [(True, False), (False, True)])
+def test_trilinear_matches_hand_lookup(align_corners, border):
+    g = torch.Generator().manual_seed(1)
+    grid = torch.randn(1, 3, 4, 5, 6, generator=g, dtype=torch.float64)
+    u = torch.rand(40, 3, generator=g, dtype=torch.float64) * 2.4 - 1.2  # some outside [-1, 1]
+    if align_corners:
+        u = u.clamp(-1, 1)  # the basis lookup always clamps (periodic map)
+    fast = dfslam.trilinear(grid, u, align_corners, "border" if border else "zeros")
+    slow = torch.stack([slow_trilinear(grid, p, align_corners, border) for p in u])
+    torch.testing.assert_close(fast, slow)
+
+
+def test_trilinear_at_grid_nodes_returns_node_values():
+    grid = torch.arange(2 * 3 * 4 * 5, dtype=torch.float32).view(1, 2, 3, 4, 5)
+    # node (x=4, y=1, z=2) with align_corners=True sits at u = 2 * idx / (size - 1) - 1
+    u = torch.tensor([[2 * 4 / 4 - 1, 2 * 1 / 3 - 1, 2 * 2 / 2 - 1]])
+    torch.testing.assert_close(dfslam.trilinear(grid, u, True)[0], grid[0, :, 2, 1, 4])
+
+
+def test_periodic_coords_tile_the_scene():
+    origin, period = torch.zeros(3), torch.tensor(0.7)
+    x = torch.rand(100, 3) * 3
+    u = dfslam.periodic_coords(x, origin, period)
+    torch.testing.assert_close(u, dfslam.periodic_coords(x + period, origin, period), atol=1e-5,
+                               rtol=0)
+    assert u.min() >= -1 and u.max() <= 1
+    # a point a quarter period in sits a quarter of the way across the grid
+    torch.testing.assert_close(dfslam.periodic_coords(torch.full((1, 3), 0.175), origin, period),
+                               torch.full((1, 3), -0.5))
+
+
+def test_feature_is_basis_times_coefficient_and_sdf_is_eq1():
+    model = dfslam.SceneModel(small_cfg(), [[-1, 1], [-1, 1.5], [0, 2]]).double()
+    g = torch.Generator().manual_seed(2)
+    for p in model.parameters():
+        p.data = torch.randn(p.shape, generator=g, dtype=torch.float64)
+    field = model.geo
+    x = torch.rand(10, 3, generator=g, dtype=torch.float64) * 2 + torch.tensor([-1, -1, 0.0])
+    lo, hi = field.bound[:, 0], field.bound[:, 1]
+    for k, p in enumerate(x):
+        b = torch.cat([slow_trilinear(B, ((p - lo) % P / (P / 2) - 1).clamp(-1, 1), True, False)
+                       for B, P in zip(field.basis, field.periods)])
+        c = slow_trilinear(field.coeff, 2 * (p - lo) / (hi - lo) - 1, False, True)
+        torch.testing.assert_close(field(x)[k], b * c)  # Hadamard product, 18 channels
+    torch.testing.assert_close(model.sdf(x), model.geo_decoder(field(x))[:, 0])  # Eq. (1)
+    assert field(x).shape == (10, 18)
+
+
+def test_parameter_count_is_independent_of_scene_size():
+    """The paper's Fig. 7 claim: model size does not grow with the map."""
+    room0 = np.array([[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]])
+    cfg = dfslam.Config(geo_hidden=0)  # the authors' linear geometry decoder
+    count = lambda b: sum(p.numel() for p in dfslam.SceneModel(cfg, b).parameters())
+    assert count(room0) == 10_627_846  # the authors' code at their room0 bound
+    assert count(room0 * 2) == count(room0) == count(room0 * 4)
+
+
+def test_basis_resolutions_rise_linearly_and_fill_the_budget():
+    cfg = dfslam.Config()
+    cells = dfslam.cells_by_aspect(32 ** 3, [11.8, 8.7, 6.8])
+    assert cells == [43, 31, 25]  # the authors' room0 coefficient grid
+    resos = dfslam.basis_resolutions(cfg.basis_dims, cfg.basis_resos,
+                                     cfg.param_budget - 18 * int(np.prod(cells)))
+    assert resos == [25, 39, 54, 69, 84, 99]
+    assert np.allclose(np.diff(resos), np.diff(resos).mean(), atol=1.5)
+
+
+# ---- Eq. (2)-(4): weights and depth ---------------------------------------------------------
+def test_weights_match_per_sample_loop():
+    sdf = torch.randn(6, 15, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    torch.testing.assert_close(dfslam.sdf_to_weights(sdf, 10.0), slow_weights(sdf, 10.0))
+
+
+def plane_rays(D, n_samples=64, tr=0.06):
+    """Samples z (R, S) around a plane at depth D (R,), and its exact SDF in units of tr."""
+    z = torch.linspace(0, 1, n_samples)[None] * (D[:, None] + 3 * tr)
+    return z, (D[:, None] - z) / tr
+
+
+def test_weights_on_a_plane_are_nonnegative_at_most_one_and_peak_at_the_surface():
+    D = torch.tensor([0.5, 1.0, 2.5])
+    z, sdf = plane_rays(D)
+    w = dfslam.sdf_to_weights(sdf, 10.0)
+    assert (w >= 0).all() and (w.sum(-1) <= 1 + 1e-6).all()
+    step = z[:, 1] - z[:, 0]
+    peak = z[torch.arange(3), w.argmax(-1)]
+    assert ((peak - D).abs() <= 2 * step).all()  # the peak is at the surface's samples
+
+
+def test_rendered_depth_matches_loop():
+    g = torch.Generator().manual_seed(4)
+    w, z = torch.rand(5, 9, generator=g), torch.rand(5, 9, generator=g).cumsum(-1)
+    slow = torch.tensor([sum(w[r, i] * z[r, i] for i in range(9)) for r in range(5)])
+    torch.testing.assert_close(dfslam.render_depth(w, z), slow)
+
+
+def test_fitted_plane_surface_within_1mm():
+    """Fit the geometry to a tilted plane with the method's own losses: the SDF's zero crossing
+    lands within 1 mm of the plane. Rendered depth, Eq. (4), sits a little in front of it: with
+    beta = 10 and these samples, opacity builds up ahead of the zero crossing, and the authors'
+    weights let the SDF terms (2000) outvote the depth term (0.1)."""
+    torch.manual_seed(0)
+    cfg = small_cfg()
+    model = dfslam.SceneModel(cfg, [[-1.5, 1.5], [-1.5, 1.5], [-0.5, 2.5]])
+    g = torch.Generator().manual_seed(0)
+    K = (50.0, 50.0, 31.5, 31.5)
+    n = torch.tensor([0.3, -0.2, -1.0]) / torch.tensor([0.3, -0.2, -1.0]).norm()
+
+    def depth_of(uv):  # z-depth of the plane n.x = -1.5 seen from the identity camera
+        d = torch.stack([(uv[:, 0] - K[2]) / K[0], (uv[:, 1] - K[3]) / K[1], torch.ones(len(uv))], -1)
+        return 1.5 / -(d @ n)
+
+    opt = torch.optim.Adam(model.parameters(), lr=0.02, betas=cfg.map_betas)
+    for _ in range(150):
+        uv = torch.randint(0, 64, (300, 2), generator=g)
+        loss, _ = dfslam.frame_loss(model, cfg, K, uv, torch.eye(4).expand(300, 4, 4),
+                                    torch.full((300, 3), 0.5), depth_of(uv.float()),
+                                    cfg.map_weights, float("inf"), g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    uv = torch.randint(8, 56, (500, 2), generator=g)
+    D = depth_of(uv.float())
+    with torch.no_grad():
+        o, d = dfslam.pixel_rays(uv.float(), K, torch.eye(4).expand(500, 4, 4))
+        zz = D[:, None] + torch.linspace(-0.06, 0.06, 1201)[None]  # 0.1 mm steps
+        s = model.sdf((o[:, None] + zz[..., None] * d[:, None]).reshape(-1, 3)).view(zz.shape)
+        crossing = zz[torch.arange(500), (s > 0).sum(-1).clamp(max=1200)]
+        z = dfslam.sample_z(D, n_strat=12, n_surf=8, far=1.2, halfwidth=1.5, tr=cfg.tr, gen=g)
+        _, depth, _ = dfslam.render_rays(model, o, d, z, beta=cfg.beta, detach_color_weights=True)
+    assert (crossing - D).abs().median() < 1e-3
+    bias = (depth - D).median()
+    assert -cfg.tr / 4 < bias < 0
+
+
+# ---- Eq. (5)-(6): feature integration ------------------------------------------------------
+def test_feature_integration_matches_loop_and_commutes_with_a_linear_decoder():
+    g = torch.Generator().manual_seed(5)
+    w, f = torch.rand(4, 7, generator=g), torch.randn(4, 7, 18, generator=g)
+    slow = torch.stack([sum(w[r, i] * f[r, i] for i in range(7)) for r in range(4)])
+    torch.testing.assert_close(dfslam.integrate_features(w, f), slow)  # Eq. (5)
+    A = torch.nn.Linear(18, 3, bias=False)
+    torch.testing.assert_close(A(dfslam.integrate_features(w, f)),  # decode the ray feature
+                               dfslam.integrate_features(w, A(f)))  # = integrate decoded colour
+
+
+# ---- Eq. (7)-(11): losses -------------------------------------------------------------------
+def test_sample_masks_partition_the_samples():
+    tr = 0.06
+    D = torch.tensor([1.0])
+    z = torch.tensor([[0.5, 0.93, 0.95, 0.97, 0.99, 1.0, 1.02, 1.03, 1.05, 1.07, 2.0]])
+    front, center, tail = dfslam.sample_masks(z, D, tr=tr, center_band=0.4)
+    back = z > D + tr
+    assert front.tolist()[0] == [True, True, False, False, False, False, False, False, False, False,
+                                 False]
+    assert center.tolist()[0] == [False, False, False, False, True, True, True, False, False,
+                                  False, False]
+    assert tail.tolist()[0] == [False, False, True, True, False, False, False, True, True, False,
+                                False]
+    total = front.int() + center.int() + tail.int() + back.int()
+    assert (total == 1).all()  # every sample in exactly one band
+
+
+def test_loss_terms_match_per_ray_loops():
+    g = torch.Generator().manual_seed(6)
+    R, S, tr = 5, 30, 0.06
+    D = 0.5 + torch.rand(R, generator=g)
+    z = torch.sort(torch.rand(R, S, generator=g) * 1.2 * D[:, None] + 0.0, -1).values
+    sdf = torch.randn(R, S, generator=g)
+    rgb, C = torch.rand(R, 3, generator=g), torch.rand(R, 3, generator=g)
+    depth = D + 0.01 * torch.randn(R, generator=g)
+    valid = torch.tensor([True, True, False, True, True])
+    terms = dfslam.loss_terms(rgb, depth, sdf, z, C, D, valid, tr=tr, center_band=0.4)
+    per_ray = {"fs": [], "center": [], "tail": []}
+    for r in range(R):
+        if not valid[r]:
+            continue
+        fs, ce, ta = [], [], []
+        for i in range(S):
+            gap = z[r, i].item() - D[r].item()
+            e = (sdf[r, i].item() * tr + z[r, i].item() - D[r].item()) ** 2
+            if gap < -tr:
+                fs.append((sdf[r, i].item() - 1) ** 2)
+            elif abs(gap) < 0.4 * tr:
+                ce.append(e)
+            elif abs(gap) <= tr:
+                ta.append(e)
+        for key, vals in zip(per_ray, (fs, ce, ta)):
+            if vals:
+                per_ray[key].append(sum(vals) / len(vals))
+    expect = [((C - rgb) ** 2).mean().item(),
+              ((D - depth)[valid] ** 2).mean().item(),
+              *(sum(v) / len(v) if v else 0.0 for v in per_ray.values())]
+    assert np.allclose([t.item() for t in terms], expect, rtol=1e-5, atol=1e-9)
+    weights = (5.0, 0.1, 5.0, 2000.0, 10.0)
+    assert math.isclose(dfslam.total_loss(terms, weights).item(),  # Eq. (11)
+                        sum(w * e for w, e in zip(weights, expect)), rel_tol=1e-5)
+
+
+def test_sample_z_covers_the_ray_and_the_surface():
+    g = torch.Generator().manual_seed(7)
+    D = torch.tensor([0.8, 2.0, 3.5])
+    z = dfslam.sample_z(D, n_strat=32, n_surf=8, far=1.2, halfwidth=1.5, tr=0.06, gen=g)
+    assert z.shape == (3, 40)
+    assert (z.diff(dim=-1) >= 0).all() and (z >= 0).all() and (z <= 1.2 * D[:, None]).all()
+    near = ((z - D[:, None]).abs() <= 1.5 * 0.06).sum(-1)
+    assert (near >= 8).all()
+
+
+# ---- poses: Eq. (12) and the parameterisation -----------------------------------------------
+def rodrigues(xi):
+    rho, phi = xi[:3], xi[3:]
+    th = phi.norm()
+    Kx = dfslam.hat(torch.cat([torch.zeros(3, dtype=xi.dtype), phi / th]))[:3, :3]
+    R = torch.eye(3, dtype=xi.dtype) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
+    V = torch.eye(3, dtype=xi.dtype) + (1 - math.cos(th)) / th * Kx + (th - math.sin(th)) / th * Kx @ Kx
+    T = torch.eye(4, dtype=xi.dtype)
+    T[:3, :3], T[:3, 3] = R, V @ rho
+    return T
+
+
+def test_se3_exp_matches_closed_form_and_passes_gradcheck():
+    xi = torch.tensor([0.1, -0.2, 0.3, 0.4, -0.1, 0.25], dtype=torch.float64, requires_grad=True)
+    torch.testing.assert_close(dfslam.se3_exp(xi), rodrigues(xi.detach()))
+    assert torch.autograd.gradcheck(dfslam.se3_exp, (xi,))
+    T0 = rodrigues(torch.tensor([1.0, 2, 3, 0.3, 0.2, 0.1], dtype=torch.float64))
+    assert torch.autograd.gradcheck(lambda x: T0 @ dfslam.se3_exp(x), (xi,))
+
+
+def test_constant_velocity_is_exact_on_uniform_motion():
+    A = rodrigues(torch.tensor([0.02, -0.01, 0.015, 0.01, 0.02, -0.015], dtype=torch.float64))
+    T0 = rodrigues(torch.tensor([1.0, 0.5, -0.3, 0.2, -0.4, 0.9], dtype=torch.float64))
+    traj = [T0]
+    for _ in range(5):
+        traj.append(A @ traj[-1])  # the same world-frame motion every frame
+    for i in range(2, 6):
+        torch.testing.assert_close(dfslam.const_velocity(traj[i - 1], traj[i - 2]), traj[i])  # Eq. (12)
+    body = [T0 @ torch.linalg.matrix_power(A, k) for k in range(4)]  # same motion, body frame
+    torch.testing.assert_close(dfslam.const_velocity(body[2], body[1]), body[3])
+
+
+def test_quaternion_round_trip_and_scalar_last_order():
+    for seed in range(20):
+        R = Rotation.random(random_state=seed).as_matrix()
+        q = dfslam.matrix_to_quat(R)
+        assert q[3] >= 0
+        ref = Rotation.from_matrix(R).as_quat()  # scipy: scalar last
+        assert np.allclose(q, ref * np.sign(ref[3]), atol=1e-9)
+        assert np.allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-9)
+
+
+def test_pixel_rays_put_samples_at_sensor_depth():
+    K = (60.0, 55.0, 31.5, 23.5)
+    c2w = rodrigues(torch.tensor([0.3, -0.2, 1.0, 0.2, 0.4, -0.3], dtype=torch.float64)).float()
+    uv = torch.tensor([[0, 0], [63, 47], [20, 30]])
+    D = torch.tensor([1.0, 2.0, 0.5])
+    pts = dfslam.backproject(uv, D, K, c2w)
+    cam = (torch.linalg.inv(c2w) @ torch.cat([pts, torch.ones(3, 1)], 1).T).T[:, :3]
+    torch.testing.assert_close(cam[:, 2], D)  # z_val is depth along the optical axis
+    torch.testing.assert_close(K[0] * cam[:, 0] / cam[:, 2] + K[2], uv[:, 0].float())
+    torch.testing.assert_close(K[1] * cam[:, 1] / cam[:, 2] + K[3], uv[:, 1].float())
+
+
+# ---- mapping window and evaluation ----------------------------------------------------------
+def test_window_ranks_keyframes_by_overlap():
+    K, H, W = (50.0, 50.0, 31.5, 23.5), 48, 64
+    pts = torch.rand(200, 3) * torch.tensor([1.0, 0.8, 0.2]) + torch.tensor([-0.5, -0.4, 2.0])
+    poses = []
+    for shift in (0.0, 3.0, 1.4, 1.0, 0.0):  # x offsets; the 2nd camera sees nothing
+        T = torch.eye(4)
+        T[0, 3] = shift
+        poses.append(T)
+    back = torch.eye(4)
+    back[:3, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0]))  # looking away
+    poses.insert(1, back)
+    overlap = dfslam.covisibility(pts, torch.stack(poses), K, H, W, margin=2)
+    assert overlap[0] == 1 and overlap[1] == 0 and overlap[2] == 0
+    assert overlap[0] > overlap[4] > overlap[3] > 0
+    assert dfslam.select_window(overlap, 4) == [0, 4, 5]  # 2 best (not last) + last keyframe
+
+
+def test_ate_is_zero_after_a_rigid_motion_and_measures_noise():
+    rng = np.random.default_rng(0)
+    gt = np.cumsum(rng.normal(size=(50, 3)) * 0.05, 0)
+    R = Rotation.from_euler("xyz", [20, -40, 70], degrees=True).as_matrix()
+    est = gt @ R.T + np.array([1.0, -2.0, 0.5])
+    assert dfslam.ate(est, gt)["ate_rmse_cm"] < 1e-8
+    offset = np.zeros_like(gt)
+    offset[::2, 0], offset[1::2, 0] = 0.01, -0.01  # +-1 cm that no rigid motion removes
+    assert abs(dfslam.ate(gt + offset, gt)["ate_rmse_cm"] - 1.0) < 0.01
+
+
+# ---- end to end on data/tiny ----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("tiny"))
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.resolve_config(scene, {"device": "cpu"})
+    metrics, model, est = dfslam.run(cfg, scene, out, log=lambda s: None)
+    return scene, cfg, metrics, model, est, out
+
+
+def test_end_to_end_tiny_tracks_under_1cm(tiny_run):
+    scene, cfg, metrics, model, est, out = tiny_run
+    assert metrics["n_frames"] == 40 and est.shape == (40, 4, 4)
+    assert metrics["ate_rmse_cm"] < 1.0
+    lines = open(os.path.join(out, "traj_est.txt")).read().splitlines()
+    assert len(lines) == 40 and all(len(ln.split()) == 8 for ln in lines)
+    first = np.array(lines[0].split(), dtype=float)
+    assert np.allclose(first[1:4], scene.poses[0][:3, 3], atol=1e-6)  # frame 0 is the GT origin
+    assert len(open(os.path.join(out, "traj_gt.txt")).read().splitlines()) == 40
+
+
+def test_tracking_recovers_a_perturbed_pose(tiny_run):
+    scene, cfg, _, model, _, _ = tiny_run
+    i = 20
+    colour, depth = dfslam.read_frame(scene, i)
+    gt = torch.tensor(scene.poses[i], dtype=torch.float32)
+    xi = torch.tensor([0.015, -0.01, 0.01, 0.02, -0.025, 0.015])  # 2.06 cm, 2.07 degrees
+    start = gt @ dfslam.se3_exp(xi)
+    assert (start - gt)[:3, 3].norm() >= 0.02
+    cfg = dataclasses.replace(cfg, track_iters=120)
+    T, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, torch.Generator().manual_seed(0))
+    assert (T - gt)[:3, 3].norm() < 3e-3
+    angle = math.acos(min(1.0, ((T[:3, :3].T @ gt[:3, :3]).trace().item() - 1) / 2))
+    assert math.degrees(angle) < 0.3
+
+
+def test_command_line_is_deterministic_and_writes_outputs(tmp_path):
+    args = ["--scene", TINY, "--frames", "5", "--map-iters-first", "20", "--device", "cpu"]
+    assert dfslam.main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert dfslam.main(args + ["--out", str(tmp_path / "b")]) == 0
+    a, b = (open(tmp_path / d / "traj_est.txt", "rb").read() for d in "ab")
+    assert a == b and len(a.splitlines()) == 5
+    metrics = json.load(open(tmp_path / "a" / "metrics.json"))
+    for key in ("ate_rmse_cm", "track_ms_per_iter", "map_ms_per_iter", "fps", "n_params"):
+        assert key in metrics
+    cfg = json.load(open(tmp_path / "a" / "config.json"))
+    assert cfg["map_iters_first"] == 20 and cfg["track_iters"] == 12  # flag, then scene.json
+
+
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
+    assert dfslam.main(["--scene", str(tmp_path / "missing")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert dfslam.main(["--scene", str(tmp_path)]) == 2
+    assert "not a known layout" in capsys.readouterr().err
