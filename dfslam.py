@@ -112,6 +112,12 @@ def pixel_rays(uv, K, c2w):
     return c2w[:, :3, 3], rays_d
 
 
+def backproject(uv, D, K, c2w):
+    """World points (R, 3) of pixels uv (R, 2) with depth D (R,) seen from c2w (4, 4)."""
+    rays_o, rays_d = pixel_rays(uv.float(), K, c2w.expand(len(uv), 4, 4))
+    return rays_o + D[:, None] * rays_d
+
+
 def sample_pixels(valid, n, gen):
     """n pixels per image (with replacement) uniformly over valid (B, H, W) -> (B, n, 2) uv."""
     idx = torch.multinomial(valid.flatten(1).float(), n, replacement=True, generator=gen)
@@ -192,9 +198,11 @@ class FactorGrids(nn.Module):
 
 
 def mlp(n_in, hidden, n_out, bias_out=True):
+    """n_in -> hidden -> GELU -> n_out; hidden = 0 gives one bias-free linear layer."""
     if hidden == 0:
         return nn.Linear(n_in, n_out, bias=False)
-    return nn.Sequential(nn.Linear(n_in, hidden), nn.GELU(), nn.Linear(hidden, n_out, bias=bias_out))
+    return nn.Sequential(nn.Linear(n_in, hidden), nn.GELU(),
+                         nn.Linear(hidden, n_out, bias=bias_out))
 
 
 class SceneModel(nn.Module):
@@ -351,7 +359,8 @@ def covisibility(points, c2w, K, H, W, margin):
     p = (w2c[:, None, :3, :3] @ points[None, :, :, None])[..., 0] + w2c[:, None, :3, 3]  # (K, P, 3)
     z = p[..., 2].clamp(min=1e-6)
     u, v = fx * p[..., 0] / z + cx, fy * p[..., 1] / z + cy
-    inside = (p[..., 2] > 0) & (u > margin) & (u < W - 1 - margin) & (v > margin) & (v < H - 1 - margin)
+    inside = ((p[..., 2] > 0) & (u > margin) & (u < W - 1 - margin)
+              & (v > margin) & (v < H - 1 - margin))
     return inside.float().mean(-1)
 
 
@@ -391,14 +400,29 @@ def map_window(model, cfg, K, colours, depths, c2w, iters, n_fixed, gen):
 
 
 # %% ---- The SLAM loop ----
-def backproject(uv, D, K, c2w):
-    """World points (R, 3) of pixels uv (R, 2) with depth D (R,) seen from c2w (4, 4)."""
-    rays_o, rays_d = pixel_rays(uv.float(), K, c2w.expand(len(uv), 4, 4))
-    return rays_o + D[:, None] * rays_d
+def map_keyframe(model, cfg, K, keyframes, colour, depth, T, gen):
+    """Map the current frame over its window and make it a keyframe; keyframes is a list of
+    [colour, depth, c2w] whose poses the joint refinement updates. Returns (pose, loss, iters)."""
+    if not keyframes:  # first frame: pose fixed, map only
+        window, iters, n_fixed = [], cfg.map_iters_first, 1
+    else:
+        uv = sample_pixels((depth > 0)[None], cfg.covis_pixels, gen)[0]
+        pts = backproject(uv, depth[uv[:, 1], uv[:, 0]], K, T)
+        overlap = covisibility(pts, torch.stack([kf[2] for kf in keyframes]), K, *depth.shape,
+                               cfg.covis_margin)
+        window, iters = select_window(overlap, cfg.map_window), cfg.map_iters
+        n_fixed = 1 if len(keyframes) > cfg.joint_after else len(window) + 1
+    frames = [keyframes[k] for k in window] + [[colour, depth, T]]
+    colours, depths, poses = (torch.stack(parts) for parts in zip(*frames))
+    poses, loss = map_window(model, cfg, K, colours, depths, poses, iters, n_fixed, gen)
+    for k, pose in zip(window, poses):
+        keyframes[k][2] = pose
+    keyframes.append([colour, depth, poses[-1]])
+    return poses[-1], loss.item(), iters
 
 
 def run(cfg, scene, out_dir, log=print):
-    """Track every frame and map every k-th over a co-visible window; write the trajectory as it
+    """Track every frame, map every k-th over a co-visible window, and write the trajectory as it
     goes. Returns the metrics dict, the model and the estimated poses (N, 4, 4)."""
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
@@ -406,71 +430,47 @@ def run(cfg, scene, out_dir, log=print):
     ids = list(range(0, len(scene.colour_paths), cfg.stride))[:cfg.frames or None]
     model = SceneModel(cfg, scene.bound).to(device)
     n_params = sum(p.numel() for p in model.parameters())
-    log(f"{scene.name}: {len(ids)} frames of {scene.W}x{scene.H} on {device}, {n_params:,} parameters")
-    os.makedirs(out_dir, exist_ok=True)
+    log(f"{scene.name}: {len(ids)} frames of {scene.W}x{scene.H} on {device}, "
+        f"{n_params:,} parameters")
     gt = None if scene.poses is None else torch.tensor(scene.poses[ids], dtype=torch.float32)
-    est, kf_frames, kf_poses = [], [], []  # kf_frames: (colour, depth) of each keyframe
-    clock = {"track_s": 0.0, "track_it": 0, "map_s": 0.0, "map_it": 0}
+    est, keyframes, clock = [], [], np.zeros(4)  # clock: track s, iters, map s, iters
     start = time.perf_counter()
+    os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "traj_est.txt"), "w") as traj:
         for n, i in enumerate(ids):
             colour, depth = (t.to(device) for t in read_frame(scene, i))
+            has_depth = bool((depth > 0).any())  # without it: constant velocity, no mapping
             t0 = time.perf_counter()
-            track_loss = float("nan")
+            track_loss = map_loss = float("nan")
             if n == 0:
                 T = (gt[0] if gt is not None else torch.eye(4)).to(device)  # the map's origin
             else:
                 T = est[-1] if n == 1 else const_velocity(est[-1], est[-2])
-                if (depth > 0).any():  # no valid depth: keep the constant-velocity pose
+                if has_depth:
                     T, loss = track(model, cfg, scene.K, colour, depth, T, gen)
-                    track_loss = loss.item()
-                    clock["track_it"] += cfg.track_iters
+                    track_loss, clock[1] = loss.item(), clock[1] + cfg.track_iters
             t1 = time.perf_counter()
-            clock["track_s"] += t1 - t0
-            map_loss = float("nan")
-            if (n == 0 or n % cfg.map_every == 0 or n == len(ids) - 1) and (depth > 0).any():
-                if n == 0:
-                    window, iters, n_fixed = [], cfg.map_iters_first, 1
-                else:
-                    uv = sample_pixels((depth > 0)[None], cfg.covis_pixels, gen)[0]
-                    pts = backproject(uv, depth[uv[:, 1], uv[:, 0]], scene.K, T)
-                    overlap = covisibility(pts, torch.stack(kf_poses), scene.K, scene.H, scene.W,
-                                           cfg.covis_margin)
-                    window, iters = select_window(overlap, cfg.map_window), cfg.map_iters
-                    n_fixed = 1 if len(kf_poses) > cfg.joint_after else len(window) + 1
-                colours = torch.stack([kf_frames[k][0] for k in window] + [colour])
-                depths = torch.stack([kf_frames[k][1] for k in window] + [depth])
-                poses = torch.stack([kf_poses[k] for k in window] + [T])
-                poses, loss = map_window(model, cfg, scene.K, colours, depths, poses, iters,
-                                         n_fixed, gen)
-                for k, pose in zip(window, poses):
-                    kf_poses[k] = pose
-                T = poses[-1]
-                kf_frames.append((colour, depth))
-                kf_poses.append(T)
-                map_loss = loss.item()
-                clock["map_it"] += iters
-            clock["map_s"] += time.perf_counter() - t1
+            if (n % cfg.map_every == 0 or n == len(ids) - 1) and has_depth:
+                T, map_loss, iters = map_keyframe(model, cfg, scene.K, keyframes, colour, depth,
+                                                  T, gen)
+                clock[3] += iters
+            t2 = time.perf_counter()
+            clock[0] += t1 - t0
+            clock[2] += t2 - t1
             est.append(T)
             traj.write(tum_line(scene.timestamps[i], T.cpu().double().numpy()) + "\n")
             traj.flush()
-            err = "" if gt is None else f"  |t - t_gt| {100 * (T.cpu() - gt[n])[:3, 3].norm():5.2f} cm"
+            dist = float("nan") if gt is None else 100 * (T.cpu() - gt[n])[:3, 3].norm()
             log(f"frame {n + 1:4d}/{len(ids)}  track {track_loss:8.5f} ({1e3 * (t1 - t0):4.0f} ms)"
-                f"  map {map_loss:8.5f} ({1e3 * (time.perf_counter() - t1):5.0f} ms){err}")
+                f"  map {map_loss:8.5f} ({1e3 * (t2 - t1):5.0f} ms)  |t - t_gt| {dist:5.2f} cm")
     wall = time.perf_counter() - start
     est = torch.stack(est).cpu().double().numpy()
     metrics = {"n_frames": len(ids), "n_params": n_params, "n_params_2e20": n_params / 2 ** 20,
-               "wall_s": wall, "fps": len(ids) / wall}
-    if clock["track_it"]:
-        metrics["track_ms_per_iter"] = 1e3 * clock["track_s"] / clock["track_it"]
-    metrics["map_ms_per_iter"] = 1e3 * clock["map_s"] / max(clock["map_it"], 1)
+               "wall_s": wall, "fps": len(ids) / wall,
+               "track_ms_per_iter": 1e3 * clock[0] / max(clock[1], 1),
+               "map_ms_per_iter": 1e3 * clock[2] / max(clock[3], 1)}
     if gt is not None:
-        gt = gt.double().numpy()
-        ok = np.isfinite(gt).all((1, 2))
-        metrics.update(ate(est[ok, :3, 3], gt[ok, :3, 3]))
-        with open(os.path.join(out_dir, "traj_gt.txt"), "w") as f:
-            f.writelines(tum_line(scene.timestamps[i], g) + "\n"
-                         for i, g, good in zip(ids, gt, ok) if good)
+        metrics.update(write_ground_truth(out_dir, scene, ids, est, gt.double().numpy()))
     return metrics, model, est
 
 
@@ -571,6 +571,15 @@ def ate(est_t, gt_t):
     err = np.linalg.norm(est_t @ R.T + t - gt_t, axis=1) * 100
     return {"ate_rmse_cm": float(np.sqrt((err ** 2).mean())), "ate_mean_cm": float(err.mean()),
             "ate_median_cm": float(np.median(err)), "ate_max_cm": float(err.max())}
+
+
+def write_ground_truth(out_dir, scene, ids, est, gt):
+    """traj_gt.txt (frames with finite ground truth) and the ATE over those frames."""
+    ok = np.isfinite(gt).all((1, 2))
+    with open(os.path.join(out_dir, "traj_gt.txt"), "w") as f:
+        f.writelines(tum_line(scene.timestamps[i], g) + "\n" for i, g, good in zip(ids, gt, ok)
+                     if good)
+    return ate(est[ok, :3, 3], gt[ok, :3, 3])
 
 
 def matrix_to_quat(R):
