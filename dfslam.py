@@ -441,18 +441,18 @@ def run(cfg, scene, out_dir, log=print):
             colour, depth = (t.to(device) for t in read_frame(scene, i))
             has_depth = bool((depth > 0).any())  # without it: constant velocity, no mapping
             t0 = time.perf_counter()
-            track_loss = map_loss = float("nan")
+            track_loss = map_loss = "-"
             if n == 0:
                 T = (gt[0] if gt is not None else torch.eye(4)).to(device)  # the map's origin
             else:
                 T = est[-1] if n == 1 else const_velocity(est[-1], est[-2])
                 if has_depth:
                     T, loss = track(model, cfg, scene.K, colour, depth, T, gen)
-                    track_loss, clock[1] = loss.item(), clock[1] + cfg.track_iters
+                    track_loss, clock[1] = f"{loss.item():.5f}", clock[1] + cfg.track_iters
             t1 = time.perf_counter()
             if (n % cfg.map_every == 0 or n == len(ids) - 1) and has_depth:
-                T, map_loss, iters = map_keyframe(model, cfg, scene.K, keyframes, colour, depth,
-                                                  T, gen)
+                T, loss, iters = map_keyframe(model, cfg, scene.K, keyframes, colour, depth, T, gen)
+                map_loss = f"{loss:.5f}"
                 clock[3] += iters
             t2 = time.perf_counter()
             clock[0] += t1 - t0
@@ -461,8 +461,8 @@ def run(cfg, scene, out_dir, log=print):
             traj.write(tum_line(scene.timestamps[i], T.cpu().double().numpy()) + "\n")
             traj.flush()
             dist = float("nan") if gt is None else 100 * (T.cpu() - gt[n])[:3, 3].norm()
-            log(f"frame {n + 1:4d}/{len(ids)}  track {track_loss:8.5f} ({1e3 * (t1 - t0):4.0f} ms)"
-                f"  map {map_loss:8.5f} ({1e3 * (t2 - t1):5.0f} ms)  |t - t_gt| {dist:5.2f} cm")
+            log(f"frame {n + 1:4d}/{len(ids)}  track {track_loss:>7} ({1e3 * (t1 - t0):4.0f} ms)"
+                f"  map {map_loss:>7} ({1e3 * (t2 - t1):5.0f} ms)  |t - t_gt| {dist:5.2f} cm")
     wall = time.perf_counter() - start
     est = torch.stack(est).cpu().double().numpy()
     metrics = {"n_frames": len(ids), "n_params": n_params, "n_params_2e20": n_params / 2 ** 20,
@@ -649,6 +649,21 @@ def resolve_config(scene, flags):
     return dataclasses.replace(Config(), **{**scene_cfg, **flags})
 
 
+def summary(m):
+    """The closing table of a run."""
+    rows = []
+    if "ate_rmse_cm" in m:
+        rows.append(f"ATE RMSE      {m['ate_rmse_cm']:8.3f} cm   (mean {m['ate_mean_cm']:.3f}, "
+                    f"median {m['ate_median_cm']:.3f}, max {m['ate_max_cm']:.3f})")
+    rows += [f"tracking      {m['track_ms_per_iter']:8.1f} ms per iteration",
+             f"mapping       {m['map_ms_per_iter']:8.1f} ms per iteration",
+             f"speed         {m['fps']:8.2f} frames/s "
+             f"({m['n_frames']} frames, {m['wall_s']:.1f} s)",
+             f"parameters  {m['n_params']:10,d}      ({m['n_params_2e20']:.2f} x 2^20, the paper's "
+             f"Table 5 unit)"]
+    return "\n".join(["", "summary", *("  " + r for r in rows)])
+
+
 def main(argv=None):
     args = vars(build_parser().parse_args(argv))
     scene_dir, out = args.pop("scene"), args.pop("out", None)
@@ -670,8 +685,7 @@ def main(argv=None):
         return 2
     with open(os.path.join(out, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=1)
-    print("\n" + "\n".join(f"  {k:<18} {v:>12.4f}" if isinstance(v, float) else f"  {k:<18} {v:>12}"
-                           for k, v in metrics.items()))
+    print(summary(metrics))
     print(f"  written to {out}/")
     return 0
 
