@@ -3,11 +3,10 @@
 Paper: "DF-SLAM: Dictionary Factors Representation for High-Fidelity Neural Implicit Dense Visual
 SLAM System" (Wei et al.). Equations are numbered (1)-(12) in the order they appear in the paper.
 
-Included: factor grids (multi-level basis grids tiled over the scene x one coefficient grid,
-separate for geometry and appearance), the geometry and colour decoders, TSDF-to-weight
-conversion, depth rendering and feature-integration colour rendering, the colour, depth,
-free-space and SDF losses, constant-velocity tracking and windowed keyframe mapping with joint
-pose refinement; then a Replica-layout reader, ATE evaluation and the command line.
+Included: factor grids (multi-level basis grids tiled over the scene x a coefficient grid, for
+geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and feature-
+integration colour rendering, the four losses, constant-velocity tracking and windowed keyframe
+mapping with joint pose refinement; then meshing, a Replica-layout reader, evaluation, the CLI.
 Left out on purpose: the authors' two processes (they strictly alternate, so one loop is the
 same algorithm), a GUI, custom CUDA, pytorch3d / open3d / trimesh.
 
@@ -24,7 +23,6 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -33,7 +31,7 @@ import torch.nn.functional as F
 
 
 # %% ---- Config: the only source of numbers ----
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Config:
     # -- representation (paper Sec. 3.1 and 4; the authors' FactorFields.py where it is silent)
     basis_dims: tuple = (4, 4, 4, 2, 2, 2)  # paper: channels of the 6 basis levels (18 in all)
@@ -80,6 +78,12 @@ class Config:
     joint_after: int = 4  # authors: refine window poses once more than 4 keyframes exist
     covis_pixels: int = 50  # authors: pixels back-projected to measure co-visibility
     covis_margin: int = 20  # authors: image border (px) a projection must clear
+    # -- reconstruction and evaluation (authors' meshing; the field's evaluation protocol)
+    mesh_voxel: float = 0.01  # authors (Replica): marching-cubes grid spacing (m)
+    mesh_samples: int = 200_000  # NICE-SLAM protocol: surface samples per mesh for acc / comp
+    eval_every: int = 4  # re-render every k-th input view for depth L1 and PSNR
+    n_pictures: int = 3  # input | rendered | error pictures written
+    render_chunk: int = 8192  # rays per batch when rendering whole images
     # -- run
     frames: int = 0  # use the first N frames (0 = all)
     stride: int = 1  # use every k-th frame
@@ -90,18 +94,15 @@ class Config:
 # %% ---- Preliminaries: poses and rays ----
 def hat(xi):
     """se(3) twist (..., 6) = (rho, phi) -> 4x4 matrix [[phi^, rho], [0, 0]]."""
-    rho, phi = xi[..., :3], xi[..., 3:]
-    zero = torch.zeros_like(phi[..., 0])
-    w = torch.stack([zero, -phi[..., 2], phi[..., 1], phi[..., 2], zero, -phi[..., 0],
-                     -phi[..., 1], phi[..., 0], zero], -1).unflatten(-1, (3, 3))
-    top = torch.cat([w, rho[..., None]], -1)  # (..., 3, 4)
-    return torch.cat([top, torch.zeros_like(top[..., :1, :])], -2)  # (..., 4, 4)
-
+    T = xi.new_zeros(*xi.shape[:-1], 4, 4)
+    T[..., 2, 1], T[..., 0, 2], T[..., 1, 0] = xi[..., 3], xi[..., 4], xi[..., 5]
+    T[..., 1, 2], T[..., 2, 0], T[..., 0, 1] = -xi[..., 3], -xi[..., 4], -xi[..., 5]
+    T[..., :3, 3] = xi[..., :3]
+    return T
 
 def se3_exp(xi):
     """Exponential map of se(3): a pose increment applied on the right, T = T0 exp(xi)."""
     return torch.linalg.matrix_exp(hat(xi))
-
 
 def pixel_rays(uv, K, c2w):
     """Rays through integer pixels uv (R, 2) of cameras c2w (R, 4, 4); |d_z| = 1 in the camera,
@@ -111,19 +112,10 @@ def pixel_rays(uv, K, c2w):
     rays_d = (c2w[:, :3, :3] @ d_cam[..., None])[..., 0]  # (R, 3)
     return c2w[:, :3, 3], rays_d
 
-
-def backproject(uv, D, K, c2w):
-    """World points (R, 3) of pixels uv (R, 2) with depth D (R,) seen from c2w (4, 4)."""
-    rays_o, rays_d = pixel_rays(uv.float(), K, c2w.expand(len(uv), 4, 4))
-    return rays_o + D[:, None] * rays_d
-
-
 def sample_pixels(valid, n, gen):
     """n pixels per image (with replacement) uniformly over valid (B, H, W) -> (B, n, 2) uv."""
     idx = torch.multinomial(valid.flatten(1).float(), n, replacement=True, generator=gen)
-    W = valid.shape[-1]
-    return torch.stack([idx % W, idx // W], -1)
-
+    return torch.stack([idx % valid.shape[-1], idx // valid.shape[-1]], -1)
 
 def sample_z(depth, *, n_strat, n_surf, far, halfwidth, tr, gen):
     """Depths of samples along each ray (R,) -> (R, S): stratified over [0, far * D] plus n_surf
@@ -143,18 +135,15 @@ def cells_by_aspect(n_cells, extent):
     voxel = (np.prod(extent) / n_cells) ** (1 / 3)
     return [int(round(e / voxel)) for e in extent]
 
-
 def basis_resolutions(dims, resos, n_basis_params):
     """Scale the linearly rising resolutions so the cubic basis grids hold n_basis_params."""
     scale = (n_basis_params / sum(c * r ** 3 for c, r in zip(dims, resos))) ** (1 / 3)
     return [int(round(r * scale)) for r in resos]
 
-
 def dct_atoms(channels, reso):
     """The authors' basis init: `channels` of the 8 separable atoms built from a constant and
     the mean-free cos(n pi / 2) along (D, H, W), each of unit norm -> (1, channels, R, R, R)."""
-    n = torch.arange(reso, dtype=torch.float32)
-    wave = torch.cos(n * math.pi / 2)
+    wave = torch.cos(torch.arange(reso) * math.pi / 2)
     atoms_1d = (torch.ones(reso), wave - wave.mean())
     vols = []
     for k in [part[0] for part in np.array_split(np.arange(8), channels)]:
@@ -163,18 +152,15 @@ def dct_atoms(channels, reso):
         vols.append(vol / vol.norm())
     return torch.stack(vols)[None]
 
-
 def trilinear(grid, u, align_corners, padding_mode="zeros"):
     """Trilinear lookup of grid (1, C, D, H, W) at u (P, 3) in [-1, 1], (x, y, z) -> (W, H, D)."""
     out = F.grid_sample(grid, u.view(1, 1, 1, -1, 3), mode="bilinear",
                         padding_mode=padding_mode, align_corners=align_corners)
     return out.view(grid.shape[1], -1).t()  # (P, C)
 
-
 def periodic_coords(x, origin, period):
     """The authors' sawtooth map: basis grids tile the scene with the given period (P, 3)."""
     return (torch.remainder(x - origin, period) / (period / 2) - 1).clamp(-1, 1)
-
 
 class FactorGrids(nn.Module):
     """One set of factor grids: multi-level basis grids B^l times one coefficient grid C."""
@@ -196,15 +182,6 @@ class FactorGrids(nn.Module):
         c = trilinear(self.coeff, 2 * (x - lo) / (hi - lo) - 1, False, "border")  # (P, F)
         return b * c
 
-
-def mlp(n_in, hidden, n_out, bias_out=True):
-    """n_in -> hidden -> GELU -> n_out; hidden = 0 gives one bias-free linear layer."""
-    if hidden == 0:
-        return nn.Linear(n_in, n_out, bias=False)
-    return nn.Sequential(nn.Linear(n_in, hidden), nn.GELU(),
-                         nn.Linear(hidden, n_out, bias=bias_out))
-
-
 class SceneModel(nn.Module):
     """Geometry and appearance factor grids with their decoders, in world coordinates."""
 
@@ -217,20 +194,19 @@ class SceneModel(nn.Module):
         resos = basis_resolutions(cfg.basis_dims, cfg.basis_resos,
                                   cfg.param_budget - n_feat * int(np.prod(cells)))
         freqs = torch.tensor(cfg.freq_bands) / max(resos) / max(cfg.freq_bands)
-        fields = {}
-        for name, reso, init in (("geo", cfg.scene_reso_g, cfg.coeff_init_g),
-                                 ("app", cfg.scene_reso_a, cfg.coeff_init_a)):
-            periods = max(extent) / (freqs * reso)  # finest cells ~ max extent / reso
-            fields[name] = FactorGrids(bound, cfg.basis_dims, resos, cells, periods, init)
-        self.geo, self.app = fields["geo"], fields["app"]
-        self.geo_decoder = mlp(n_feat, cfg.geo_hidden, 1)
-        self.color_decoder = nn.Sequential(mlp(n_feat, cfg.color_hidden, 3, bias_out=False),
-                                           nn.Sigmoid())
+        grids = lambda reso, init: FactorGrids(  # the finest period has ~ max extent / reso cells
+            bound, cfg.basis_dims, resos, cells, max(extent) / (freqs * reso), init)
+        self.geo = grids(cfg.scene_reso_g, cfg.coeff_init_g)  # geometry
+        self.app = grids(cfg.scene_reso_a, cfg.coeff_init_a)  # appearance
+        h = cfg.geo_hidden  # paper: 18 -> 64 -> 1 (GELU); 0: the authors' linear 18 -> 1
+        self.geo_decoder = (nn.Sequential(nn.Linear(n_feat, h), nn.GELU(), nn.Linear(h, 1)) if h
+                            else nn.Linear(n_feat, 1, bias=False))
+        self.color_decoder = nn.Sequential(nn.Linear(n_feat, cfg.color_hidden), nn.GELU(),
+                                           nn.Linear(cfg.color_hidden, 3, bias=False), nn.Sigmoid())
 
     def sdf(self, x):
         """s(x) = MLP_g(f_g(x)), Eq. (1), in units of the truncation distance (P, 3) -> (P,)."""
         return self.geo_decoder(self.geo(x))[:, 0]  # Eq. (1)
-
 
 def sdf_to_weights(sdf, beta):
     """TSDF to density and rendering weights, Eq. (2)-(3): (R, S) -> (R, S)."""
@@ -238,7 +214,6 @@ def sdf_to_weights(sdf, beta):
     trans = torch.cumprod(1 - sigma + 1e-10, -1)  # prod_{j<=i}(1 - sigma_j); 1e-10 as authors
     trans = torch.cat([torch.ones_like(trans[:, :1]), trans[:, :-1]], -1)  # j < i
     return sigma * trans  # Eq. (3)
-
 
 def render_depth(weights, z_vals):
     """Rendered depth D(r) = sum_i w_i z_i, Eq. (4): (R, S) -> (R,)."""
@@ -249,7 +224,6 @@ def render_depth(weights, z_vals):
 def integrate_features(weights, feats):
     """Ray feature f_a(r) = sum_i w_i f_a(x_i), Eq. (5): (R, S), (R, S, F) -> (R, F)."""
     return (weights[..., None] * feats).sum(-2)  # Eq. (5)
-
 
 def render_rays(model, rays_o, rays_d, z_vals, *, beta, detach_color_weights):
     """Colour (R, 3), depth (R,) and samples' SDF (R, S) of rays (R, 3) sampled at z_vals (R, S)."""
@@ -273,14 +247,11 @@ def sample_masks(z_vals, depth, *, tr, center_band):
     tail = (gap.abs() <= tr) & ~front & ~center
     return front, center, tail
 
-
 def ray_mean(err, mask):
     """Mean over each ray's masked samples, then over the rays that have any: (R, S) -> ()."""
-    count = mask.sum(-1)
-    per_ray = (err * mask).sum(-1) / count.clamp(min=1)
-    has = count > 0
-    return (per_ray * has).sum() / has.sum().clamp(min=1)
-
+    count = mask.sum(-1)  # (R,)
+    per_ray = (err * mask).sum(-1) / count.clamp(min=1)  # 0 for a ray without such samples
+    return per_ray.sum() / (count > 0).sum().clamp(min=1)
 
 def loss_terms(rgb, depth, sdf, z_vals, C, D, valid, *, tr, center_band):
     """The four losses of Eq. (7)-(10), the SDF one split into centre and tail bands.
@@ -294,22 +265,24 @@ def loss_terms(rgb, depth, sdf, z_vals, C, D, valid, *, tr, center_band):
             ray_mean(sdf_err, center),  # Eq. (10), centre band
             ray_mean(sdf_err, tail))  # Eq. (10), tail band
 
-
 def total_loss(terms, weights):
     """L = lambda_c L_c + lambda_d L_d + lambda_fs L_fs + lambda_sdf L_sdf, Eq. (11)."""
     return sum(w * term for w, term in zip(weights, terms))  # Eq. (11)
 
-
-
-def frame_loss(model, cfg, K, uv, c2w, C, D, weights, outlier, gen):
-    """Render pixels uv (R, 2) from poses c2w (R, 4, 4) with measured colour C (R, 3) and depth
-    D (R,); rays whose depth error exceeds `outlier` x the median skip the depth and SDF terms.
-    Returns the weighted loss of Eq. (11) and its five terms."""
+def render_pixels(model, cfg, K, uv, c2w, D, gen):
+    """Render pixels uv (R, 2) seen from c2w (R, 4, 4), sampling around the measured depth D
+    (R,) -> rgb (R, 3), depth (R,), sdf (R, S), z_vals (R, S)."""
     rays_o, rays_d = pixel_rays(uv.float(), K, c2w)
     z_vals = sample_z(D, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
-                      halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=gen)  # (R, S)
-    rgb, depth, sdf = render_rays(model, rays_o, rays_d, z_vals, beta=cfg.beta,
-                                  detach_color_weights=cfg.detach_color_weights)
+                      halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=gen)
+    return (*render_rays(model, rays_o, rays_d, z_vals, beta=cfg.beta,
+                         detach_color_weights=cfg.detach_color_weights), z_vals)
+
+def frame_loss(model, cfg, K, uv, c2w, C, D, weights, outlier, gen):
+    """Loss of Eq. (11) and its five terms for pixels uv (R, 2) seen from c2w (R, 4, 4) with
+    measured colour C (R, 3) and depth D (R,); rays whose depth error exceeds `outlier` x the
+    median skip the depth and SDF terms."""
+    rgb, depth, sdf, z_vals = render_pixels(model, cfg, K, uv, c2w, D, gen)
     err = (D - depth.detach()).abs()
     valid = (D > 0) & ~(err > outlier * err.median())  # ~(>) so that outlier = inf keeps all
     terms = loss_terms(rgb, depth, sdf, z_vals, C, D, valid, tr=cfg.tr, center_band=cfg.center_band)
@@ -321,14 +294,12 @@ def const_velocity(T_prev, T_prev2):
     """Constant-velocity initialisation, Eq. (12): T_i = T_{i-1} T_{i-2}^-1 T_{i-1}."""
     return T_prev @ torch.linalg.inv(T_prev2) @ T_prev  # Eq. (12)
 
-
 def track(model, cfg, K, colour, depth, T_init, gen):
     """Pose-only optimisation of one frame (H, W, 3), (H, W) on the frozen map, starting from
     T_init (4, 4); returns the pose with the lowest loss seen (as the authors do) and that loss."""
-    H, W = depth.shape
-    e = cfg.track_edge
+    e, (H, W) = cfg.track_edge, depth.shape
     usable = torch.zeros_like(depth, dtype=torch.bool)
-    usable[e:H - e, e:W - e] = depth[e:H - e, e:W - e] > 0
+    usable[e:H - e, e:W - e] = depth[e:H - e, e:W - e] > 0  # valid depth, off the border
     rho = torch.zeros(3, device=depth.device, requires_grad=True)  # translation increment (m)
     phi = torch.zeros(3, device=depth.device, requires_grad=True)  # rotation increment (rad)
     opt = torch.optim.Adam([{"params": [rho], "lr": cfg.track_lr_trans},
@@ -355,14 +326,12 @@ def track(model, cfg, K, colour, depth, T_init, gen):
 def covisibility(points, c2w, K, H, W, margin):
     """Fraction of world points (P, 3) that land inside each camera c2w (K, 4, 4) -> (K,)."""
     fx, fy, cx, cy = K
-    w2c = torch.linalg.inv(c2w)
-    p = (w2c[:, None, :3, :3] @ points[None, :, :, None])[..., 0] + w2c[:, None, :3, 3]  # (K, P, 3)
+    p = (points[None] - c2w[:, None, :3, 3]) @ c2w[:, :3, :3]  # camera coordinates (K, P, 3)
     z = p[..., 2].clamp(min=1e-6)
     u, v = fx * p[..., 0] / z + cx, fy * p[..., 1] / z + cy
     inside = ((p[..., 2] > 0) & (u > margin) & (u < W - 1 - margin)
               & (v > margin) & (v < H - 1 - margin))
     return inside.float().mean(-1)
-
 
 def select_window(overlap, size):
     """Window keyframes: the size-2 keyframes (last one excluded) that see most of the current
@@ -371,20 +340,17 @@ def select_window(overlap, size):
     ranked = torch.argsort(rest, descending=True, stable=True)[:max(size - 2, 0)]
     return sorted(ranked[rest[ranked] > 0].tolist()) + [len(overlap) - 1]
 
-
 def map_window(model, cfg, K, colours, depths, c2w, iters, n_fixed, gen):
-    """Optimise the map jointly with the poses c2w (F, 4, 4) of a window of frames colours
-    (F, H, W, 3), depths (F, H, W); the first n_fixed poses stay fixed. Returns the poses and
-    the last iteration's loss."""
+    """Optimise the map with the poses c2w (F, 4, 4) of window frames colours (F, H, W, 3),
+    depths (F, H, W), the first n_fixed held; returns the poses and the last loss."""
     n_frames = len(c2w)
     xi = torch.zeros(n_frames, 6, device=c2w.device, requires_grad=n_frames > n_fixed)
     free = (torch.arange(n_frames, device=c2w.device) >= n_fixed).float()[:, None]  # (F, 1)
     grids = [p for field in (model.geo, model.app) for p in field.parameters()]
     decoders = [*model.geo_decoder.parameters(), *model.color_decoder.parameters()]
-    groups = [{"params": grids, "lr": cfg.map_lr_grid}, {"params": decoders, "lr": cfg.map_lr_mlp}]
-    if n_frames > n_fixed:
-        groups.append({"params": [xi], "lr": cfg.map_lr_pose})
-    opt = torch.optim.Adam(groups, betas=cfg.map_betas)  # fresh every call, as the authors
+    opt = torch.optim.Adam([{"params": grids, "lr": cfg.map_lr_grid},  # fresh every call
+                            {"params": decoders, "lr": cfg.map_lr_mlp},  # (as the authors)
+                            {"params": [xi], "lr": cfg.map_lr_pose}], betas=cfg.map_betas)
     n = max(cfg.map_pixels // n_frames, 1)
     fid = torch.arange(n_frames, device=c2w.device).repeat_interleave(n)  # (R,)
     loss = torch.zeros(())
@@ -407,7 +373,8 @@ def map_keyframe(model, cfg, K, keyframes, colour, depth, T, gen):
         window, iters, n_fixed = [], cfg.map_iters_first, 1
     else:
         uv = sample_pixels((depth > 0)[None], cfg.covis_pixels, gen)[0]
-        pts = backproject(uv, depth[uv[:, 1], uv[:, 0]], K, T)
+        rays_o, rays_d = pixel_rays(uv.float(), K, T.expand(len(uv), 4, 4))
+        pts = rays_o + depth[uv[:, 1], uv[:, 0], None] * rays_d  # back-projected (P, 3)
         overlap = covisibility(pts, torch.stack([kf[2] for kf in keyframes]), K, *depth.shape,
                                cfg.covis_margin)
         window, iters = select_window(overlap, cfg.map_window), cfg.map_iters
@@ -420,14 +387,16 @@ def map_keyframe(model, cfg, K, keyframes, colour, depth, T, gen):
     keyframes.append([colour, depth, poses[-1]])
     return poses[-1], loss.item(), iters
 
+def frame_ids(cfg, scene):
+    """Indices of the frames a run uses: every stride-th, the first `frames` of them."""
+    return list(range(0, len(scene.colour_paths), cfg.stride))[:cfg.frames or None]
 
 def run(cfg, scene, out_dir, log=print):
     """Track every frame, map every k-th over a co-visible window, and write the trajectory as it
     goes. Returns the metrics dict, the model and the estimated poses (N, 4, 4)."""
-    device = pick_device(cfg.device)
+    device, ids = pick_device(cfg.device), frame_ids(cfg, scene)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator(device).manual_seed(cfg.seed)
-    ids = list(range(0, len(scene.colour_paths), cfg.stride))[:cfg.frames or None]
     model = SceneModel(cfg, scene.bound).to(device)
     n_params = sum(p.numel() for p in model.parameters())
     log(f"{scene.name}: {len(ids)} frames of {scene.W}x{scene.H} on {device}, "
@@ -455,8 +424,7 @@ def run(cfg, scene, out_dir, log=print):
                 map_loss = f"{loss:.5f}"
                 clock[3] += iters
             t2 = time.perf_counter()
-            clock[0] += t1 - t0
-            clock[2] += t2 - t1
+            clock[[0, 2]] += (t1 - t0, t2 - t1)
             est.append(T)
             traj.write(tum_line(scene.timestamps[i], T.cpu().double().numpy()) + "\n")
             traj.flush()
@@ -469,16 +437,149 @@ def run(cfg, scene, out_dir, log=print):
                "wall_s": wall, "fps": len(ids) / wall,
                "track_ms_per_iter": 1e3 * clock[0] / max(clock[1], 1),
                "map_ms_per_iter": 1e3 * clock[2] / max(clock[3], 1)}
-    if gt is not None:
-        metrics.update(write_ground_truth(out_dir, scene, ids, est, gt.double().numpy()))
+    if gt is not None:  # traj_gt.txt and ATE over the frames with finite ground truth
+        gt, ok = gt.double().numpy(), torch.isfinite(gt).all(2).all(1).numpy()
+        with open(os.path.join(out_dir, "traj_gt.txt"), "w") as f:
+            f.writelines(tum_line(scene.timestamps[i], g) + "\n" for i, g in
+                         zip(np.array(ids)[ok], gt[ok]))
+        metrics.update(ate(est[ok, :3, 3], gt[ok, :3, 3]))
     return metrics, model, est
 
 
+# %% ---- Reconstruction: mesh, culling, pictures, map.pt ----
+def extract_mesh(model, bound, voxel, chunk):
+    """Marching cubes of the SDF at `voxel` spacing inside bound (3, 2), queried one x-slice at a
+    time -> verts (V, 3), faces (F, 3), vertex colours (V, 3) uint8 decoded from f_a(v)."""
+    from skimage import measure
+    dev = next(model.parameters()).device
+    axes = [torch.arange(lo, hi + 1e-9, voxel, dtype=torch.float32) for lo, hi in bound]
+    yz = torch.cartesian_prod(axes[1], axes[2])  # (Y * Z, 2)
+    with torch.no_grad():
+        sdf = np.stack([model.sdf(torch.cat([x.expand(len(yz), 1), yz], 1).to(dev)).cpu()
+                        .numpy().reshape(len(axes[1]), -1) for x in axes[0]])  # (X, Y, Z)
+        if not sdf.min() < 0 < sdf.max():  # no surface inside the bound
+            return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+        verts, faces = measure.marching_cubes(sdf, 0.0, spacing=(voxel,) * 3)[:2]  # outward
+        verts += [a[0].item() for a in axes]
+        rgb = torch.cat([model.color_decoder(model.app(p.to(dev))).cpu()
+                         for p in torch.from_numpy(verts).float().split(chunk)])
+    return verts, faces, (rgb.numpy() * 255).round().astype(np.uint8)
+
+def cull_unseen(verts, faces, views, K, tr):
+    """Faces with a vertex some view (c2w (4, 4), depth (H, W)) saw in front, inside the image and
+    at most tr behind the depth (authors' culling) -> kept vertex ids, faces re-indexed."""
+    fx, fy, cx, cy = K
+    seen = np.zeros(len(verts), bool)
+    for c2w, depth in views:
+        p = (verts - c2w[:3, 3]) @ c2w[:3, :3]  # camera coordinates (V, 3)
+        z = np.maximum(p[:, 2], 1e-6)
+        u, v = np.round(fx * p[:, 0] / z + cx), np.round(fy * p[:, 1] / z + cy)
+        ok = (p[:, 2] > 0) & (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
+        d = np.zeros(len(verts))
+        d[ok] = depth[v[ok].astype(int), u[ok].astype(int)]
+        seen |= ok & (d > 0) & (d + tr >= p[:, 2])
+    used, remap = np.unique(faces[seen[faces].any(1)], return_inverse=True)
+    return used, remap.reshape(-1, 3)
+
+def render_image(model, cfg, K, c2w, depth, gen):
+    """Render every pixel with measured depth of one view -> colour (H, W, 3), depth (H, W)."""
+    v, u = torch.nonzero(depth > 0, as_tuple=True)
+    rgb, d_hat = depth.new_zeros(*depth.shape, 3), torch.zeros_like(depth)
+    with torch.no_grad():
+        for k in torch.arange(len(u), device=depth.device).split(cfg.render_chunk):
+            uv = torch.stack([u[k], v[k]], -1)
+            rgb[v[k], u[k]], d_hat[v[k], u[k]] = render_pixels(
+                model, cfg, K, uv, c2w.expand(len(k), 4, 4), depth[v[k], u[k]], gen)[:2]
+    return rgb, d_hat
+
+def view_picture(colour, rgb, depth, d_hat, tr):
+    """Input | rendered | error, colour above (error x 4) and depth below (error full scale
+    2 tr), colour-mapped -> (2H, 3W, 3) uint8, enlarged to about 720 pixels wide."""
+    stops = np.array([[13, 8, 90], [25, 100, 150], [50, 180, 115], [240, 230, 40]])  # blue-yellow
+    colormap = lambda x: np.stack([np.interp(np.clip(x, 0, 1), np.linspace(0, 1, 4), stops[:, c])
+                                   for c in range(3)], -1).astype(np.uint8)
+    to8 = lambda a: (np.clip(a, 0, 1) * 255).astype(np.uint8)
+    top = [to8(colour), to8(rgb), colormap(4 * np.abs(rgb - colour).mean(-1))]
+    bottom = [colormap(depth / depth.max()), colormap(d_hat / depth.max()),
+              colormap((depth > 0) * np.abs(d_hat - depth) / (2 * tr))]
+    image = np.concatenate([np.concatenate(top, 1), np.concatenate(bottom, 1)])
+    k = -(-720 // image.shape[1])
+    return image.repeat(k, 0).repeat(k, 1)
+
+def trajectory_picture(est_t, gt_t, size=480):
+    """Top view of the ground-truth (white) and aligned estimated (orange) camera centres."""
+    from PIL import Image, ImageDraw
+    from skimage.draw import line_aa
+    R, t = align_rigid(est_t, gt_t)
+    ate_cm, est_t = ate(est_t, gt_t)["ate_rmse_cm"], est_t @ R.T + t
+    axes = np.sort(np.argsort(gt_t.std(0))[1:])  # drop the axis the cameras move least along
+    both = np.concatenate([gt_t, est_t])[:, axes]
+    lo, span = both.min(0), max(np.ptp(both, 0).max(), 1e-6)
+    image = np.full((size, size, 3), 30, np.uint8)
+    for track, colour in ((gt_t, (255, 255, 255)), (est_t, (255, 140, 0))):
+        q = ((track[:, axes] - lo) / span * (size - 60) + 30).astype(int)
+        for (x0, y0), (x1, y1) in zip(q[:-1], q[1:]):
+            rr, cc, val = line_aa(size - 1 - y0, x0, size - 1 - y1, x1)
+            image[rr, cc] = val[:, None] * colour + (1 - val[:, None]) * image[rr, cc]
+    picture = Image.fromarray(image)
+    ImageDraw.Draw(picture).text((10, 8), f"ATE RMSE {ate_cm:.2f} cm (white: ground truth, "
+                                          f"orange: estimate, aligned)", fill=(255, 255, 255))
+    return np.asarray(picture)
+
+def save_map(path, model, cfg, poses):
+    """The map, decoders and poses as a plain dict: torch.load(path, weights_only=True)."""
+    torch.save({"state": model.state_dict(), "poses": torch.as_tensor(poses),
+                "config": json.dumps(dataclasses.asdict(cfg))}, path)
+
+def load_map(path):
+    """Rebuild (model, cfg, poses (N, 4, 4)) from a map.pt, on the CPU, ready to render."""
+    d = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = as_config(json.loads(d["config"]))
+    model = SceneModel(cfg, d["state"]["geo.bound"].numpy())
+    model.load_state_dict(d["state"])
+    return model, cfg, d["poses"].numpy()
+
+def reconstruct(cfg, scene, ids, model, est, out_dir, gt_mesh=None):
+    """After the run: the culled mesh.ply with accuracy / completion, depth L1 and PSNR of input
+    views re-rendered at their estimated poses, pictures, and map.pt. Returns the metrics."""
+    import imageio.v3 as iio
+    dev = next(model.parameters()).device
+    gen = torch.Generator(dev).manual_seed(cfg.seed)
+    views = lambda poses: ((p, read_frame(scene, i)[1].numpy()) for i, p in zip(ids, poses))
+    verts, faces, rgb = extract_mesh(model, scene.bound, cfg.mesh_voxel, cfg.render_chunk)
+    used, faces = cull_unseen(verts, faces, views(est), scene.K, cfg.tr)
+    write_ply(os.path.join(out_dir, "mesh.ply"), verts[used], faces, rgb[used])
+    metrics, gt_mesh = {}, gt_mesh or scene.gt_mesh
+    if gt_mesh and scene.poses is not None and len(faces):
+        g_verts, g_faces, _ = read_ply(gt_mesh)  # culled like ours, at the ground-truth poses
+        g_used, g_faces = cull_unseen(g_verts, g_faces, views(scene.poses[ids]), scene.K, cfg.tr)
+        metrics.update(mesh_metrics((verts[used], faces), (g_verts[g_used], g_faces),
+                                    cfg.mesh_samples, cfg.seed))
+    l1, psnr, evals = [], [], list(range(0, len(ids), cfg.eval_every))
+    shown = {evals[k] for k in np.linspace(0, len(evals) - 1, cfg.n_pictures).round().astype(int)}
+    for n in evals:
+        colour, depth = (t.to(dev) for t in read_frame(scene, ids[n]))
+        rgb_hat, d_hat = render_image(model, cfg, scene.K, torch.tensor(est[n]).float().to(dev),
+                                      depth, gen)
+        valid = depth > 0
+        l1.append(100 * (d_hat - depth)[valid].abs().mean().item())
+        psnr.append(-10 * math.log10(((rgb_hat - colour)[valid] ** 2).mean().item()))
+        if n in shown:
+            iio.imwrite(os.path.join(out_dir, f"view_{ids[n]:06d}.png"), view_picture(
+                *(t.cpu().numpy() for t in (colour, rgb_hat, depth, d_hat)), cfg.tr))
+    metrics.update(depth_l1_cm=float(np.mean(l1)), psnr_db=float(np.mean(psnr)))
+    if scene.poses is not None:
+        iio.imwrite(os.path.join(out_dir, "trajectory.png"),
+                    trajectory_picture(est[:, :3, 3], scene.poses[ids][:, :3, 3]))
+    save_map(os.path.join(out_dir, "map.pt"), model, cfg, est)
+    return metrics
+
+
 # %% ---- Data: scene layouts ----
-@dataclass
+@dataclasses.dataclass
 class Scene:
-    """An RGB-D sequence: files, intrinsics K = (fx, fy, cx, cy), camera-to-world ground truth
-    (N, 4, 4) in OpenCV axes or None, bound (3, 2) in metres, and Config overrides."""
+    """An RGB-D sequence: image files, K = (fx, fy, cx, cy), ground-truth camera-to-world poses
+    (N, 4, 4) in OpenCV axes or None, bound (3, 2) in metres, Config overrides, timestamps."""
     name: str
     colour_paths: list
     depth_paths: list
@@ -490,61 +591,58 @@ class Scene:
     bound: np.ndarray
     config: dict
     timestamps: list
-
+    gt_mesh: str = None
 
 class InputError(Exception):
     """Bad input: main prints the message (naming the file) and exits with status 2."""
 
-
 REPLICA_CAMERA = {"H": 680, "W": 1200, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5,
                   "depth_scale": 6553.5}  # NICE-SLAM's preprocessed Replica
 
-
 def load_replica(path):
-    """Replica as preprocessed by NICE-SLAM: results/frame*.{jpg,png}, results/depth*.png,
-    traj.txt (a camera-to-world 4x4 a line); optional scene.json overrides the camera."""
-    meta_path = os.path.join(path, "scene.json")
-    meta = dict(REPLICA_CAMERA)
+    """Replica as preprocessed by NICE-SLAM: results/frame*.{jpg,png}, results/depth*.png and
+    traj.txt (a camera-to-world 4x4 a line), with camera and bound from scene.json."""
+    meta, meta_path, res = dict(REPLICA_CAMERA), os.path.join(path, "scene.json"), f"{path}/results"
     if os.path.exists(meta_path):
         with open(meta_path) as f:
             meta.update(json.load(f))
-    colour = sorted(glob.glob(os.path.join(path, "results", "frame*.jpg")) +
-                    glob.glob(os.path.join(path, "results", "frame*.png")))
-    depth = sorted(glob.glob(os.path.join(path, "results", "depth*.png")))
+    colour = sorted(glob.glob(f"{res}/frame*.jpg") + glob.glob(f"{res}/frame*.png"))
+    depth = sorted(glob.glob(f"{res}/depth*.png"))
     if not colour or len(colour) != len(depth):
-        raise InputError(f"{path}/results: {len(colour)} colour and {len(depth)} depth frames")
-    poses = None
-    traj_path = os.path.join(path, "traj.txt")
-    if os.path.exists(traj_path):
-        rows = np.loadtxt(traj_path, ndmin=2)
+        raise InputError(f"{res}: {len(colour)} colour and {len(depth)} depth frames")
+    poses, traj, mesh = None, os.path.join(path, "traj.txt"), os.path.join(path, "mesh_gt.ply")
+    if os.path.exists(traj):
+        rows = np.loadtxt(traj, ndmin=2)
         if rows.shape[1] != 16 or len(rows) < len(colour):
-            raise InputError(f"{traj_path}: {len(rows)} poses of {rows.shape[1]} numbers "
-                             f"for {len(colour)} frames (want 16 numbers a line)")
+            raise InputError(f"{traj}: {len(rows)} lines of {rows.shape[1]} numbers for "
+                             f"{len(colour)} frames (want 16 a line)")
         poses = rows[:len(colour)].reshape(-1, 4, 4)
     if "bound" not in meta:
         raise InputError(f"{meta_path}: no 'bound' [[xmin, xmax], [ymin, ymax], [zmin, zmax]]")
     return Scene(os.path.basename(os.path.normpath(path)), colour, depth,
                  float(meta["depth_scale"]), int(meta["H"]), int(meta["W"]),
                  tuple(float(meta[k]) for k in ("fx", "fy", "cx", "cy")), poses,
-                 np.array(meta["bound"], dtype=float), meta.get("config", {}),
-                 list(range(len(colour))))
-
+                 np.array(meta["bound"], float), meta.get("config", {}), list(range(len(colour))),
+                 mesh if os.path.exists(mesh) else None)
 
 def load_scene(path):
-    """Read a scene folder, telling the layout apart by what it holds."""
+    """Read a scene folder, telling its layout apart by what it holds, and check its bound."""
     if not os.path.isdir(path):
         raise InputError(f"{path}: no such folder")
-    if os.path.isdir(os.path.join(path, "results")):
-        return load_replica(path)
-    raise InputError(f"{path}: not a known layout (looked for results/ of the Replica layout)")
-
+    if not os.path.isdir(os.path.join(path, "results")):
+        raise InputError(f"{path}: not a known layout (looked for results/ of the Replica layout)")
+    scene = load_replica(path)
+    first = None if scene.poses is None else scene.poses[0, :3, 3]
+    if first is not None and not ((scene.bound[:, 0] < first) & (first < scene.bound[:, 1])).all():
+        raise InputError(f"{path}: the bound {scene.bound.tolist()} does not contain the first "
+                         f"camera at {first.round(3).tolist()}")
+    return scene
 
 def read_frame(scene, i):
     """Colour (H, W, 3) in [0, 1] and depth (H, W) in metres of frame i, as float32 tensors."""
     import imageio.v3 as iio
     try:
-        colour = iio.imread(scene.colour_paths[i])[..., :3]
-        depth = iio.imread(scene.depth_paths[i])
+        colour, depth = iio.imread(scene.colour_paths[i])[..., :3], iio.imread(scene.depth_paths[i])
     except Exception as e:  # imageio raises many kinds; name the file, not the library
         raise InputError(f"{scene.colour_paths[i]} / {scene.depth_paths[i]}: unreadable ({e})")
     if colour.shape[:2] != depth.shape or depth.shape != (scene.H, scene.W):
@@ -556,14 +654,11 @@ def read_frame(scene, i):
 
 # %% ---- Evaluation ----
 def align_rigid(src, dst):
-    """Rotation R and translation t minimising sum |R src + t - dst|^2 over points (N, 3),
-    no scale (Horn / Umeyama closed form, as evo_ape -a)."""
+    """R, t minimising sum |R src + t - dst|^2 over (N, 3), no scale (Horn; as evo_ape -a)."""
     mu_s, mu_d = src.mean(0), dst.mean(0)
     U, _, Vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s))
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ S @ Vt
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     return R, mu_d - R @ mu_s
-
 
 def ate(est_t, gt_t):
     """ATE of camera positions (N, 3) after rigid alignment, in cm."""
@@ -572,121 +667,139 @@ def ate(est_t, gt_t):
     return {"ate_rmse_cm": float(np.sqrt((err ** 2).mean())), "ate_mean_cm": float(err.mean()),
             "ate_median_cm": float(np.median(err)), "ate_max_cm": float(err.max())}
 
-
-def write_ground_truth(out_dir, scene, ids, est, gt):
-    """traj_gt.txt (frames with finite ground truth) and the ATE over those frames."""
-    ok = np.isfinite(gt).all((1, 2))
-    with open(os.path.join(out_dir, "traj_gt.txt"), "w") as f:
-        f.writelines(tum_line(scene.timestamps[i], g) + "\n" for i, g, good in zip(ids, gt, ok)
-                     if good)
-    return ate(est[ok, :3, 3], gt[ok, :3, 3])
-
-
-def matrix_to_quat(R):
-    """Unit quaternion (qx, qy, qz, qw), scalar last with qw >= 0, of a rotation matrix (3, 3)."""
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    q = np.array([x, y, z, w])
-    return q / np.linalg.norm(q)
-
-
 def tum_line(stamp, c2w):
-    """One TUM trajectory line: 'timestamp tx ty tz qx qy qz qw'."""
-    values = [*c2w[:3, 3], *matrix_to_quat(c2w[:3, :3])]
-    return f"{stamp} " + " ".join(f"{v:.9f}" for v in values)
+    """One TUM trajectory line 'timestamp tx ty tz qx qy qz qw' (scalar last, qw >= 0)."""
+    from scipy.spatial.transform import Rotation
+    q = Rotation.from_matrix(c2w[:3, :3]).as_quat()
+    return f"{stamp} " + " ".join(f"{v:.9f}" for v in [*c2w[:3, 3], *(q if q[3] >= 0 else -q)])
+
+def sample_surface(verts, faces, n, seed):
+    """n points (n, 3) uniformly by area on a triangle mesh, from a seeded generator."""
+    rng, (a, b, c) = np.random.default_rng(seed), (verts[faces[:, k]] for k in range(3))
+    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    tri = rng.choice(len(faces), n, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random((n, 1))), rng.random((n, 1))
+    return a[tri] * (1 - r1) + b[tri] * (r1 * (1 - r2)) + c[tri] * (r1 * r2)
+
+def mesh_metrics(rec, gt, n, seed):
+    """Accuracy, completion (cm), completion ratio (% of gt samples within 5 cm) of meshes
+    rec, gt = (verts, faces), from n area-weighted samples on each."""
+    from scipy.spatial import cKDTree
+    p_rec, p_gt = sample_surface(*rec, n, seed), sample_surface(*gt, n, seed)
+    acc, comp = cKDTree(p_gt).query(p_rec)[0], cKDTree(p_rec).query(p_gt)[0]
+    return {"acc_cm": 100 * float(acc.mean()), "comp_cm": 100 * float(comp.mean()),
+            "comp_ratio_pct": 100 * float((comp < 0.05).mean())}
+
+PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2",
+             "ushort": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+             "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+
+def write_ply(path, verts, faces, colours):
+    """Binary little-endian PLY: float x y z, uchar red green blue, triangle faces."""
+    v = np.zeros(len(verts), [("xyz", "<f4", 3), ("rgb", "u1", 3)])
+    f = np.zeros(len(faces), [("n", "u1"), ("idx", "<i4", 3)])
+    v["xyz"], v["rgb"], f["n"], f["idx"] = verts, colours, 3, faces
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n"
+              "property float x\nproperty float y\nproperty float z\nproperty uchar red\n"
+              f"property uchar green\nproperty uchar blue\nelement face {len(f)}\n"
+              "property list uchar int vertex_indices\nend_header\n")
+    with open(path, "wb") as out:
+        out.write(header.encode("ascii") + v.tobytes() + f.tobytes())
+
+def read_ply(path):
+    """Vertices (V, 3), triangles (F, 3), colours (V, 3) or None of an ASCII or binary LE PLY
+    (a vertex element, then a face element of one list property)."""
+    with open(path, "rb") as fh:
+        head, _, body = fh.read().partition(b"end_header\n")
+    header = head.decode("ascii", "replace").splitlines()
+    words = [ln.split() for ln in header]
+    count = {w[1]: int(w[2]) for w in words if w[0] == "element"}
+    props = [w[1:] for w in words if w[0] == "property"]
+    nv, nf, vprops, (_, n_type, i_type, _) = count["vertex"], count["face"], props[:-1], props[-1]
+    names = [name for _, name in vprops]
+    if header[1] == "format ascii 1.0":
+        rows = body.split()
+        v = np.array(rows[:nv * len(names)], float).reshape(nv, -1)
+        f = np.array(rows[nv * len(names):][:4 * nf], np.int64).reshape(nf, 4)[:, 1:]
+    elif header[1] == "format binary_little_endian 1.0":
+        vd = np.dtype([(name, PLY_TYPES[t]) for t, name in vprops])
+        v = np.stack([np.frombuffer(body, vd, nv)[name].astype(float) for name in names], 1)
+        f = np.frombuffer(body, [("n", PLY_TYPES[n_type]), ("i", PLY_TYPES[i_type], 3)], nf,
+                          nv * vd.itemsize)["i"]
+    else:
+        raise InputError(f"{path}: {header[1]!r} is not a PLY format this reader knows")
+    col = [names.index(c) for c in ("red", "green", "blue") if c in names]
+    return v[:, :3], f.astype(np.int64), v[:, col].astype(np.uint8) if len(col) == 3 else None
 
 
 # %% ---- Command line ----
 def pick_device(name):
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
-        return torch.device("mps")
-    return torch.device("cpu")
-
-
-def field_comments():
-    """The '# ...' comment of each Config field, for --help."""
-    import inspect
-    lines = inspect.getsource(Config).splitlines()
-    return {ln.split(":")[0].strip(): ln.split("#", 1)[1].strip() for ln in lines
-            if "#" in ln and ":" in ln.split("#")[0] and "=" in ln.split("#")[0]}
-
-
-def parse_bool(text):
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"not a boolean: {text}")
-
+    if name == "auto":  # cuda, then mps, then cpu
+        mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+        name = "cuda" if torch.cuda.is_available() else "mps" if mps else "cpu"
+    return torch.device(name)
 
 def build_parser():
+    """--scene, --out, --gt-mesh, and one flag per Config field with its comment as help."""
+    import inspect
+    src = [ln.strip() for ln in inspect.getsource(Config).splitlines()]
+    notes = {ln.split(":")[0]: ln.split("# ", 1)[1] for ln in src if " = " in ln and "# " in ln}
     ap = argparse.ArgumentParser(description="DF-SLAM, one file: track and map an RGB-D scene.")
     ap.add_argument("--scene", required=True, help="scene folder (Replica layout + scene.json)")
     ap.add_argument("--out", help="output folder (default out/<scene name>)")
-    notes = field_comments()
+    ap.add_argument("--gt-mesh", help="ground-truth mesh (default: the scene's mesh_gt.ply)")
     for f in dataclasses.fields(Config):
         d = f.default
-        kw = ({"type": parse_bool} if isinstance(d, bool) else
+        boolean = lambda text: ("false", "true").index(text.lower()) == 1  # ValueError: exit 2
+        kw = ({"type": boolean} if isinstance(d, bool) else
               {"type": type(d[0]), "nargs": len(d)} if isinstance(d, tuple) else {"type": type(d)})
         ap.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=argparse.SUPPRESS,
                         help=f"{notes.get(f.name, '')} [default {d}]", **kw)
     return ap
 
+def as_config(values, source="config"):
+    """A Config from a dict of field values (JSON lists become tuples)."""
+    unknown = set(values) - {f.name for f in dataclasses.fields(Config)}
+    if unknown:
+        raise InputError(f"{source}: unknown config key(s) {sorted(unknown)}")
+    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 def resolve_config(scene, flags):
-    """Config defaults, then the scene's own 'config' overrides, then command-line flags."""
-    names = {f.name for f in dataclasses.fields(Config)}
-    unknown = set(scene.config) - names
-    if unknown:
-        raise InputError(f"scene.json: unknown config key(s) {sorted(unknown)}")
-    scene_cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in scene.config.items()}
-    return dataclasses.replace(Config(), **{**scene_cfg, **flags})
+    """Config defaults, then the scene's own 'config' (scene.json), then command-line flags."""
+    return as_config({**scene.config, **flags}, f"{scene.name}/scene.json")
 
-
-def summary(m):
-    """The closing table of a run."""
-    rows = []
-    if "ate_rmse_cm" in m:
-        rows.append(f"ATE RMSE      {m['ate_rmse_cm']:8.3f} cm   (mean {m['ate_mean_cm']:.3f}, "
-                    f"median {m['ate_median_cm']:.3f}, max {m['ate_max_cm']:.3f})")
-    rows += [f"tracking      {m['track_ms_per_iter']:8.1f} ms per iteration",
-             f"mapping       {m['map_ms_per_iter']:8.1f} ms per iteration",
-             f"speed         {m['fps']:8.2f} frames/s "
-             f"({m['n_frames']} frames, {m['wall_s']:.1f} s)",
-             f"parameters  {m['n_params']:10,d}      ({m['n_params_2e20']:.2f} x 2^20, the paper's "
-             f"Table 5 unit)"]
-    return "\n".join(["", "summary", *("  " + r for r in rows)])
-
+def summary(m, name):
+    """The closing table: a row laid out like the paper's Table 1 (plus PSNR, ATE), then cost."""
+    cols = [k for k in ("acc_cm", "comp_cm", "comp_ratio_pct", "depth_l1_cm", "psnr_db",
+                        "ate_rmse_cm") if k in m]
+    return "\n".join(["", f"  {'scene':<10}" + "".join(f"{k:>15}" for k in cols),
+                      f"  {name:<10}" + "".join(f"{m[k]:>15.3f}" for k in cols), "",
+                      f"  tracking {m['track_ms_per_iter']:.1f} ms/iter, mapping "
+                      f"{m['map_ms_per_iter']:.1f} ms/iter, {m['fps']:.2f} frames/s over "
+                      f"{m['n_frames']} frames; {m['wall_s']:.1f} s in all",
+                      f"  {m['n_params']:,} parameters ({m['n_params_2e20']:.2f} x 2^20: the "
+                      f"paper's Table 5 'MB')"])
 
 def main(argv=None):
     args = vars(build_parser().parse_args(argv))
-    scene_dir, out = args.pop("scene"), args.pop("out", None)
+    scene_dir, out, gt_mesh = args.pop("scene"), args.pop("out", None), args.pop("gt_mesh", None)
     try:
         scene = load_scene(scene_dir)
         cfg = resolve_config(scene, args)
-        lo, hi = scene.bound[:, 0], scene.bound[:, 1]
-        if scene.poses is not None and not np.all((lo < scene.poses[0, :3, 3]) &
-                                                  (scene.poses[0, :3, 3] < hi)):
-            raise InputError(f"{scene_dir}: the bound {scene.bound.tolist()} does not contain "
-                             f"the first camera at {scene.poses[0, :3, 3].round(3).tolist()}")
         out = out or os.path.join("out", scene.name)
         os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "config.json"), "w") as f:
             json.dump(dataclasses.asdict(cfg), f, indent=1)
-        metrics, _, _ = run(cfg, scene, out)
+        start = time.perf_counter()
+        metrics, model, est = run(cfg, scene, out)
+        metrics.update(reconstruct(cfg, scene, frame_ids(cfg, scene), model, est, out, gt_mesh))
+        metrics["wall_s"] = time.perf_counter() - start  # tracking, mapping and evaluation
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     with open(os.path.join(out, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=1)
-    print(summary(metrics))
-    print(f"  written to {out}/")
+    print(summary(metrics, scene.name) + f"\n  written to {out}/")
     return 0
 
 

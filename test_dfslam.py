@@ -299,14 +299,20 @@ def test_constant_velocity_is_exact_on_uniform_motion():
     torch.testing.assert_close(dfslam.const_velocity(body[2], body[1]), body[3])
 
 
-def test_quaternion_round_trip_and_scalar_last_order():
+def test_tum_line_round_trips_with_a_scalar_last_quaternion():
     for seed in range(20):
-        R = Rotation.random(random_state=seed).as_matrix()
-        q = dfslam.matrix_to_quat(R)
-        assert q[3] >= 0
-        ref = Rotation.from_matrix(R).as_quat()  # scipy: scalar last
-        assert np.allclose(q, ref * np.sign(ref[3]), atol=1e-9)
-        assert np.allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-9)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+        T[:3, 3] = [seed, -0.5, 2.0]
+        values = np.array(dfslam.tum_line(7, T).split(), float)
+        assert values[0] == 7 and np.allclose(values[1:4], T[:3, 3])
+        q = values[4:]
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-8
+        assert np.allclose(Rotation.from_quat(q).as_matrix(), T[:3, :3], atol=1e-8)
+    quarter = np.eye(4)
+    quarter[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # 90 degrees about z
+    q = np.array(dfslam.tum_line(0, quarter).split()[4:], float)
+    assert np.allclose(q, [0, 0, math.sqrt(0.5), math.sqrt(0.5)])  # qx qy qz qw
 
 
 def test_pixel_rays_put_samples_at_sensor_depth():
@@ -314,7 +320,8 @@ def test_pixel_rays_put_samples_at_sensor_depth():
     c2w = rodrigues(torch.tensor([0.3, -0.2, 1.0, 0.2, 0.4, -0.3], dtype=torch.float64)).float()
     uv = torch.tensor([[0, 0], [63, 47], [20, 30]])
     D = torch.tensor([1.0, 2.0, 0.5])
-    pts = dfslam.backproject(uv, D, K, c2w)
+    rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, c2w.expand(3, 4, 4))
+    pts = rays_o + D[:, None] * rays_d
     cam = (torch.linalg.inv(c2w) @ torch.cat([pts, torch.ones(3, 1)], 1).T).T[:, :3]
     torch.testing.assert_close(cam[:, 2], D)  # z_val is depth along the optical axis
     torch.testing.assert_close(K[0] * cam[:, 0] / cam[:, 2] + K[2], uv[:, 0].float())
@@ -357,6 +364,7 @@ def tiny_run(tmp_path_factory):
     scene = dfslam.load_scene(TINY)
     cfg = dfslam.resolve_config(scene, {"device": "cpu"})
     metrics, model, est = dfslam.run(cfg, scene, out, log=lambda s: None)
+    metrics.update(dfslam.reconstruct(cfg, scene, dfslam.frame_ids(cfg, scene), model, est, out))
     return scene, cfg, metrics, model, est, out
 
 
@@ -369,6 +377,92 @@ def test_end_to_end_tiny_tracks_under_1cm(tiny_run):
     first = np.array(lines[0].split(), dtype=float)
     assert np.allclose(first[1:4], scene.poses[0][:3, 3], atol=1e-6)  # frame 0 is the GT origin
     assert len(open(os.path.join(out, "traj_gt.txt")).read().splitlines()) == 40
+
+
+# ---- reconstruction and its evaluation -----------------------------------------------------
+class Sphere(torch.nn.Module):
+    """An analytic SDF standing in for SceneModel: a sphere, coloured by position."""
+
+    def __init__(self, centre, radius):
+        super().__init__()
+        self.centre, self.radius = torch.nn.Parameter(torch.tensor(centre)), radius
+        self.app, self.color_decoder = torch.nn.Identity(), torch.nn.Sigmoid()
+
+    def sdf(self, x):
+        return (x - self.centre).norm(dim=-1) - self.radius
+
+
+def test_mesh_of_an_analytic_sphere_is_within_half_a_voxel():
+    voxel, centre, radius = 0.05, np.array([0.1, -0.05, 0.2]), 0.4
+    bound = np.array([[-0.6, 0.8], [-0.7, 0.6], [-0.5, 0.9]])
+    verts, faces, rgb = dfslam.extract_mesh(Sphere(centre.tolist(), radius), bound, voxel, 4096)
+    on_mesh = dfslam.sample_surface(verts, faces, 50_000, 0)
+    assert np.abs(np.linalg.norm(on_mesh - centre, axis=1) - radius).mean() < voxel / 2  # acc
+    d = np.random.default_rng(1).normal(size=(20_000, 3))
+    on_sphere = centre + radius * d / np.linalg.norm(d, axis=1, keepdims=True)
+    from scipy.spatial import cKDTree
+    assert cKDTree(on_mesh).query(on_sphere)[0].mean() < voxel / 2  # completion
+    a, b, c = (verts[faces[:, k]] for k in range(3))
+    outward = (np.cross(b - a, c - a) * ((a + b + c) / 3 - centre)).sum(1) > -1e-12
+    assert outward.all()  # faces wind so their normals point into free space
+    assert rgb.dtype == np.uint8 and rgb.shape == verts.shape
+
+
+def test_ply_write_read_round_trip_and_ascii(tmp_path):
+    rng = np.random.default_rng(0)
+    verts = rng.normal(size=(50, 3)).astype(np.float32)
+    faces = rng.integers(0, 50, size=(80, 3))
+    colours = rng.integers(0, 256, size=(50, 3)).astype(np.uint8)
+    dfslam.write_ply(tmp_path / "m.ply", verts, faces, colours)
+    v, f, c = dfslam.read_ply(tmp_path / "m.ply")
+    assert (v == verts).all() and (f == faces).all() and (c == colours).all()
+    (tmp_path / "a.ply").write_text(
+        "ply\nformat ascii 1.0\ncomment by hand\nelement vertex 3\nproperty float x\n"
+        "property float y\nproperty float z\nelement face 1\n"
+        "property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0.5\n0 2 0\n3 0 1 2\n")
+    v, f, c = dfslam.read_ply(tmp_path / "a.ply")
+    assert np.allclose(v, [[0, 0, 0], [1, 0, 0.5], [0, 2, 0]]) and f.tolist() == [[0, 1, 2]]
+    assert c is None
+
+
+def test_mesh_metrics_against_itself_and_a_shifted_copy():
+    verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    same = dfslam.mesh_metrics((verts, faces), (verts, faces), 100_000, 0)
+    assert same == {"acc_cm": 0.0, "comp_cm": 0.0, "comp_ratio_pct": 100.0}
+    shifted = dfslam.mesh_metrics((verts + [0, 0, 0.01], faces), (verts, faces), 100_000, 0)
+    assert abs(shifted["acc_cm"] - 1) < 0.1 and abs(shifted["comp_cm"] - 1) < 0.1
+    assert shifted["comp_ratio_pct"] == 100.0
+    far = dfslam.mesh_metrics((verts + [0, 0, 0.1], faces), (verts, faces), 10_000, 0)
+    assert far["comp_ratio_pct"] == 0.0 and abs(far["acc_cm"] - 10) < 0.1
+
+
+def test_culling_keeps_what_a_camera_saw_and_drops_the_rest():
+    K = (50.0, 50.0, 31.5, 23.5)
+    depth = np.full((48, 64), 2.0)  # a wall 2 m in front of the identity camera
+    tri = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]])
+    verts = np.concatenate([tri + [0, 0, 1.5],  # in view, in front of the wall: kept
+                            tri + [0, 0, -1.0],  # behind the camera: dropped
+                            tri + [0, 0, 2.5],  # hidden behind the wall by more than tr: dropped
+                            tri + [0, 0, 2.03]])  # on the wall within tr: kept
+    faces = np.arange(12).reshape(4, 3)
+    used, kept = dfslam.cull_unseen(verts, faces, [(np.eye(4), depth)], K, tr=0.06)
+    assert np.allclose(verts[used][kept].reshape(-1, 3)[:, 2].reshape(2, 3)[:, 0], [1.5, 2.03])
+
+
+def test_end_to_end_tiny_reconstruction(tiny_run):
+    scene, cfg, metrics, model, est, out = tiny_run
+    assert metrics["acc_cm"] < 2 and metrics["comp_cm"] < 2 and metrics["comp_ratio_pct"] > 95
+    assert metrics["depth_l1_cm"] < 2 and metrics["psnr_db"] > 25
+    for name in ("mesh.ply", "trajectory.png", "map.pt", "view_000000.png"):
+        assert os.path.getsize(os.path.join(out, name)) > 0
+    v, f, c = dfslam.read_ply(os.path.join(out, "mesh.ply"))
+    assert len(f) > 1000 and c is not None
+    loaded, cfg2, poses = dfslam.load_map(os.path.join(out, "map.pt"))
+    assert cfg2 == cfg and np.allclose(poses, est)
+    x = torch.rand(100, 3) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.sdf(x), model.cpu().sdf(x))
 
 
 def test_tracking_recovers_a_perturbed_pose(tiny_run):
@@ -393,7 +487,8 @@ def test_command_line_is_deterministic_and_writes_outputs(tmp_path):
     a, b = (open(tmp_path / d / "traj_est.txt", "rb").read() for d in "ab")
     assert a == b and len(a.splitlines()) == 5
     metrics = json.load(open(tmp_path / "a" / "metrics.json"))
-    for key in ("ate_rmse_cm", "track_ms_per_iter", "map_ms_per_iter", "fps", "n_params"):
+    for key in ("ate_rmse_cm", "track_ms_per_iter", "map_ms_per_iter", "fps", "n_params",
+                "acc_cm", "comp_cm", "comp_ratio_pct", "depth_l1_cm", "psnr_db", "wall_s"):
         assert key in metrics
     cfg = json.load(open(tmp_path / "a" / "config.json"))
     assert cfg["map_iters_first"] == 20 and cfg["track_iters"] == 12  # flag, then scene.json

@@ -37,6 +37,7 @@ CPU_CONFIG = {
     "param_budget": 1_000_000, "scene_reso_g": 128, "scene_reso_a": 256,
     "n_strat": 12, "n_surf": 8, "track_pixels": 300, "track_iters": 12, "track_edge": 4,
     "map_pixels": 800, "map_iters": 15, "map_iters_first": 60, "map_window": 8,
+    "mesh_voxel": 0.02,
 }
 
 
@@ -207,7 +208,7 @@ def gt_mesh(obj, bound):
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
     sdf = scene_sdf(grid.reshape(-1, 3), obj).reshape(grid.shape[:3])
     verts, faces, _, _ = measure.marching_cubes(sdf, level=0.0, spacing=(MESH_VOXEL,) * 3)
-    return verts + bound[:, 0], faces[:, ::-1]                     # outward-facing winding
+    return verts + bound[:, 0], faces  # winding: normals point into free space (SDF > 0)
 
 
 def main(argv=None):
