@@ -18,16 +18,22 @@ Poses are camera-to-world 4x4 matrices in OpenCV camera axes (x right, y down, z
 import argparse
 import dataclasses
 import glob
+import inspect
 import json
 import math
 import os
 import sys
 import time
 
+import imageio.v3 as iio
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from PIL import Image, ImageDraw
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from skimage import draw, measure
 
 
 # %% ---- Config: the only source of numbers ----
@@ -145,12 +151,9 @@ def dct_atoms(channels, reso):
     the mean-free cos(n pi / 2) along (D, H, W), each of unit norm -> (1, channels, R, R, R)."""
     wave = torch.cos(torch.arange(reso) * math.pi / 2)
     atoms_1d = (torch.ones(reso), wave - wave.mean())
-    vols = []
-    for k in [part[0] for part in np.array_split(np.arange(8), channels)]:
-        a, b, c = (atoms_1d[(k >> s) & 1] for s in (2, 1, 0))  # frequency along D, H, W
-        vol = a[:, None, None] * b[None, :, None] * c[None, None, :]
-        vols.append(vol / vol.norm())
-    return torch.stack(vols)[None]
+    picks = [part[0] for part in np.array_split(np.arange(8), channels)]  # bits of k: D, H, W
+    vols = [torch.einsum("i,j,k->ijk", *(atoms_1d[(k >> s) & 1] for s in (2, 1, 0))) for k in picks]
+    return torch.stack([v / v.norm() for v in vols])[None]
 
 def trilinear(grid, u, align_corners, padding_mode="zeros"):
     """Trilinear lookup of grid (1, C, D, H, W) at u (P, 3) in [-1, 1], (x, y, z) -> (W, H, D)."""
@@ -169,8 +172,7 @@ class FactorGrids(nn.Module):
         super().__init__()
         self.basis = nn.ParameterList([nn.Parameter(dct_atoms(c, r)) for c, r in
                                        zip(dims, basis_resos)])
-        d, h, w = coeff_cells[::-1]  # grid axes (D, H, W) = (z, y, x)
-        self.coeff = nn.Parameter(torch.full((1, sum(dims), d, h, w), coeff_init))
+        self.coeff = nn.Parameter(torch.full((1, sum(dims), *coeff_cells[::-1]), coeff_init))
         self.register_buffer("bound", bound)  # (3, 2) world box
         self.register_buffer("periods", periods)  # (levels,) metres
 
@@ -399,8 +401,7 @@ def run(cfg, scene, out_dir, log=print):
     gen = torch.Generator(device).manual_seed(cfg.seed)
     model = SceneModel(cfg, scene.bound).to(device)
     n_params = sum(p.numel() for p in model.parameters())
-    log(f"{scene.name}: {len(ids)} frames of {scene.W}x{scene.H} on {device}, "
-        f"{n_params:,} parameters")
+    log(f"{scene.name}: {len(ids)} frames, {scene.W}x{scene.H}, {device}, {n_params:,} parameters")
     gt = None if scene.poses is None else torch.tensor(scene.poses[ids], dtype=torch.float32)
     est, keyframes, clock = [], [], np.zeros(4)  # clock: track s, iters, map s, iters
     start = time.perf_counter()
@@ -450,7 +451,6 @@ def run(cfg, scene, out_dir, log=print):
 def extract_mesh(model, bound, voxel, chunk):
     """Marching cubes of the SDF at `voxel` spacing inside bound (3, 2), queried one x-slice at a
     time -> verts (V, 3), faces (F, 3), vertex colours (V, 3) uint8 decoded from f_a(v)."""
-    from skimage import measure
     dev = next(model.parameters()).device
     axes = [torch.arange(lo, hi + 1e-9, voxel, dtype=torch.float32) for lo, hi in bound]
     yz = torch.cartesian_prod(axes[1], axes[2])  # (Y * Z, 2)
@@ -475,8 +475,8 @@ def cull_unseen(verts, faces, views, K, tr):
         z = np.maximum(p[:, 2], 1e-6)
         u, v = np.round(fx * p[:, 0] / z + cx), np.round(fy * p[:, 1] / z + cy)
         ok = (p[:, 2] > 0) & (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
-        d = np.zeros(len(verts))
-        d[ok] = depth[v[ok].astype(int), u[ok].astype(int)]
+        d = np.where(ok, depth[v.clip(0, depth.shape[0] - 1).astype(int),
+                               u.clip(0, depth.shape[1] - 1).astype(int)], 0)
         seen |= ok & (d > 0) & (d + tr >= p[:, 2])
     used, remap = np.unique(faces[seen[faces].any(1)], return_inverse=True)
     return used, remap.reshape(-1, 3)
@@ -508,8 +508,6 @@ def view_picture(colour, rgb, depth, d_hat, tr):
 
 def trajectory_picture(est_t, gt_t, size=480):
     """Top view of the ground-truth (white) and aligned estimated (orange) camera centres."""
-    from PIL import Image, ImageDraw
-    from skimage.draw import line_aa
     R, t = align_rigid(est_t, gt_t)
     ate_cm, est_t = ate(est_t, gt_t)["ate_rmse_cm"], est_t @ R.T + t
     axes = np.sort(np.argsort(gt_t.std(0))[1:])  # drop the axis the cameras move least along
@@ -519,7 +517,7 @@ def trajectory_picture(est_t, gt_t, size=480):
     for track, colour in ((gt_t, (255, 255, 255)), (est_t, (255, 140, 0))):
         q = ((track[:, axes] - lo) / span * (size - 60) + 30).astype(int)
         for (x0, y0), (x1, y1) in zip(q[:-1], q[1:]):
-            rr, cc, val = line_aa(size - 1 - y0, x0, size - 1 - y1, x1)
+            rr, cc, val = draw.line_aa(size - 1 - y0, x0, size - 1 - y1, x1)
             image[rr, cc] = val[:, None] * colour + (1 - val[:, None]) * image[rr, cc]
     picture = Image.fromarray(image)
     ImageDraw.Draw(picture).text((10, 8), f"ATE RMSE {ate_cm:.2f} cm (white: ground truth, "
@@ -542,7 +540,6 @@ def load_map(path):
 def reconstruct(cfg, scene, ids, model, est, out_dir, gt_mesh=None):
     """After the run: the culled mesh.ply with accuracy / completion, depth L1 and PSNR of input
     views re-rendered at their estimated poses, pictures, and map.pt. Returns the metrics."""
-    import imageio.v3 as iio
     dev = next(model.parameters()).device
     gen = torch.Generator(dev).manual_seed(cfg.seed)
     views = lambda poses: ((p, read_frame(scene, i)[1].numpy()) for i, p in zip(ids, poses))
@@ -640,7 +637,6 @@ def load_scene(path):
 
 def read_frame(scene, i):
     """Colour (H, W, 3) in [0, 1] and depth (H, W) in metres of frame i, as float32 tensors."""
-    import imageio.v3 as iio
     try:
         colour, depth = iio.imread(scene.colour_paths[i])[..., :3], iio.imread(scene.depth_paths[i])
     except Exception as e:  # imageio raises many kinds; name the file, not the library
@@ -669,7 +665,6 @@ def ate(est_t, gt_t):
 
 def tum_line(stamp, c2w):
     """One TUM trajectory line 'timestamp tx ty tz qx qy qz qw' (scalar last, qw >= 0)."""
-    from scipy.spatial.transform import Rotation
     q = Rotation.from_matrix(c2w[:3, :3]).as_quat()
     return f"{stamp} " + " ".join(f"{v:.9f}" for v in [*c2w[:3, 3], *(q if q[3] >= 0 else -q)])
 
@@ -684,7 +679,6 @@ def sample_surface(verts, faces, n, seed):
 def mesh_metrics(rec, gt, n, seed):
     """Accuracy, completion (cm), completion ratio (% of gt samples within 5 cm) of meshes
     rec, gt = (verts, faces), from n area-weighted samples on each."""
-    from scipy.spatial import cKDTree
     p_rec, p_gt = sample_surface(*rec, n, seed), sample_surface(*gt, n, seed)
     acc, comp = cKDTree(p_gt).query(p_rec)[0], cKDTree(p_rec).query(p_gt)[0]
     return {"acc_cm": 100 * float(acc.mean()), "comp_cm": 100 * float(comp.mean()),
@@ -741,7 +735,6 @@ def pick_device(name):
 
 def build_parser():
     """--scene, --out, --gt-mesh, and one flag per Config field with its comment as help."""
-    import inspect
     src = [ln.strip() for ln in inspect.getsource(Config).splitlines()]
     notes = {ln.split(":")[0]: ln.split("# ", 1)[1] for ln in src if " = " in ln and "# " in ln}
     ap = argparse.ArgumentParser(description="DF-SLAM, one file: track and map an RGB-D scene.")
