@@ -213,8 +213,7 @@ class SceneModel(nn.Module):
 def sdf_to_weights(sdf, beta):
     """TSDF to density and rendering weights, Eq. (2)-(3): (R, S) -> (R, S)."""
     sigma = 1 - torch.exp(-beta * torch.sigmoid(-sdf * beta))  # Eq. (2)
-    # 1e-10 as the authors; the clamp keeps its products out of float32's (slow) denormals
-    trans = torch.cumprod(1 - sigma + 1e-10, -1).clamp(min=1e-30)  # prod_{j<=i} (1 - sigma_j)
+    trans = torch.cumprod(1 - sigma + 1e-10, -1)  # prod_{j<=i}(1 - sigma_j); 1e-10 as authors
     trans = torch.cat([torch.ones_like(trans[:, :1]), trans[:, :-1]], -1)  # j < i
     return sigma * trans  # Eq. (3)
 
@@ -382,8 +381,9 @@ def map_keyframe(model, cfg, K, keyframes, colour, depth, T, gen):
                                cfg.covis_margin)
         window, iters = select_window(overlap, cfg.map_window), cfg.map_iters
         n_fixed = 1 if len(keyframes) > cfg.joint_after else len(window) + 1
-    stacks = map(torch.stack, zip(*[keyframes[k] for k in window], (colour, depth, T)))  # window
-    poses, loss = map_window(model, cfg, K, *stacks, iters, n_fixed, gen)  # colours, depths, c2w
+    frames = [keyframes[k] for k in window] + [[colour, depth, T]]
+    colours, depths, poses = (torch.stack(parts) for parts in zip(*frames))
+    poses, loss = map_window(model, cfg, K, colours, depths, poses, iters, n_fixed, gen)
     for k, pose in zip(window, poses):
         keyframes[k][2] = pose
     keyframes.append([colour, depth, poses[-1]])
