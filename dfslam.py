@@ -24,6 +24,7 @@ import math
 import os
 import sys
 import time
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -51,6 +52,7 @@ class Config:
     coeff_init_a: float = 1.0  # authors: constant initial appearance coefficients
     geo_hidden: int = 64  # paper: one hidden layer of 64; 0 = the authors' linear 18 -> 1
     color_hidden: int = 128  # paper: two layers of 128 (authors: GELU, sigmoid)
+    shared_grids: bool = False  # ablation (paper Table 6): one grid set for geometry and colour
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
     tr: float = 0.06  # paper: truncation distance (m); the decoder's SDF is in units of tr
     beta: float = 10.0  # paper: sharpness of the TSDF-to-density map, Eq. (2)
@@ -59,6 +61,7 @@ class Config:
     strat_far: float = 1.2  # authors: stratified samples end at 1.2 x measured depth
     surf_halfwidth: float = 1.5  # authors: surface samples span D +- 1.5 tr
     detach_color_weights: bool = True  # authors (Replica): colour loss does not move geometry
+    volume_rendering: bool = False  # ablation (Table 8): decode each sample, then composite
     # -- losses, Eq. (7)-(11): weights (colour, depth, free space, SDF centre, SDF tail)
     track_weights: tuple = (5.0, 0.1, 10.0, 5000.0, 50.0)  # authors' tracker (Replica)
     map_weights: tuple = (5.0, 0.1, 5.0, 2000.0, 10.0)  # authors' mapper (Replica)
@@ -147,12 +150,14 @@ def basis_resolutions(dims, resos, n_basis_params):
     return [int(round(r * scale)) for r in resos]
 
 def dct_atoms(channels, reso):
-    """The authors' basis init: `channels` of the 8 separable atoms built from a constant and
-    the mean-free cos(n pi / 2) along (D, H, W), each of unit norm -> (1, channels, R, R, R)."""
-    wave = torch.cos(torch.arange(reso) * math.pi / 2)
-    atoms_1d = (torch.ones(reso), wave - wave.mean())
-    picks = [part[0] for part in np.array_split(np.arange(8), channels)]  # bits of k: D, H, W
-    vols = [torch.einsum("i,j,k->ijk", *(atoms_1d[(k >> s) & 1] for s in (2, 1, 0))) for k in picks]
+    """The authors' basis init: `channels` of the p^3 separable atoms cos(n k pi / p), mean-free
+    for k > 0, along (D, H, W), of unit norm (p = 2 up to 7 channels) -> (1, C, R, R, R)."""
+    p, n = int(channels ** (1 / 3) + 1), torch.arange(reso)
+    waves = [torch.cos(n * k * math.pi / p) for k in range(p)]
+    atoms_1d = [w - w.mean() if k else w for k, w in enumerate(waves)]
+    picks = [part[0] for part in np.array_split(np.arange(p ** 3), channels)]  # k in base p
+    vols = [torch.einsum("i,j,k->ijk", atoms_1d[k // p ** 2], atoms_1d[k // p % p], atoms_1d[k % p])
+            for k in picks]
     return torch.stack([v / v.norm() for v in vols])[None]
 
 def trilinear(grid, u, align_corners, padding_mode="zeros"):
@@ -167,11 +172,9 @@ def periodic_coords(x, origin, period):
 
 class FactorGrids(nn.Module):
     """One set of factor grids: multi-level basis grids B^l times one coefficient grid C."""
-
     def __init__(self, bound, dims, basis_resos, coeff_cells, periods, coeff_init):
         super().__init__()
-        self.basis = nn.ParameterList([nn.Parameter(dct_atoms(c, r)) for c, r in
-                                       zip(dims, basis_resos)])
+        self.basis = nn.ParameterList([dct_atoms(c, r) for c, r in zip(dims, basis_resos)])
         self.coeff = nn.Parameter(torch.full((1, sum(dims), *coeff_cells[::-1]), coeff_init))
         self.register_buffer("bound", bound)  # (3, 2) world box
         self.register_buffer("periods", periods)  # (levels,) metres
@@ -186,7 +189,6 @@ class FactorGrids(nn.Module):
 
 class SceneModel(nn.Module):
     """Geometry and appearance factor grids with their decoders, in world coordinates."""
-
     def __init__(self, cfg, bound):
         super().__init__()
         bound = torch.as_tensor(bound, dtype=torch.float32)
@@ -199,7 +201,7 @@ class SceneModel(nn.Module):
         grids = lambda reso, init: FactorGrids(  # the finest period has ~ max extent / reso cells
             bound, cfg.basis_dims, resos, cells, max(extent) / (freqs * reso), init)
         self.geo = grids(cfg.scene_reso_g, cfg.coeff_init_g)  # geometry
-        self.app = grids(cfg.scene_reso_a, cfg.coeff_init_a)  # appearance
+        self.app = self.geo if cfg.shared_grids else grids(cfg.scene_reso_a, cfg.coeff_init_a)
         h = cfg.geo_hidden  # paper: 18 -> 64 -> 1 (GELU); 0: the authors' linear 18 -> 1
         self.geo_decoder = (nn.Sequential(nn.Linear(n_feat, h), nn.GELU(), nn.Linear(h, 1)) if h
                             else nn.Linear(n_feat, 1, bias=False))
@@ -227,7 +229,8 @@ def integrate_features(weights, feats):
     """Ray feature f_a(r) = sum_i w_i f_a(x_i), Eq. (5): (R, S), (R, S, F) -> (R, F)."""
     return (weights[..., None] * feats).sum(-2)  # Eq. (5)
 
-def render_rays(model, rays_o, rays_d, z_vals, *, beta, detach_color_weights):
+def render_rays(model, rays_o, rays_d, z_vals, *, beta, detach_color_weights,
+                volume_rendering=False):
     """Colour (R, 3), depth (R,) and samples' SDF (R, S) of rays (R, 3) sampled at z_vals (R, S)."""
     x = (rays_o[:, None] + z_vals[..., None] * rays_d[:, None]).reshape(-1, 3)  # (R*S, 3)
     sdf = model.sdf(x).view(z_vals.shape)  # (R, S)
@@ -235,8 +238,9 @@ def render_rays(model, rays_o, rays_d, z_vals, *, beta, detach_color_weights):
     depth = render_depth(weights, z_vals)
     f_a = model.app(x).view(*z_vals.shape, -1)  # (R, S, F)
     w_c = weights.detach() if detach_color_weights else weights
-    rgb = model.color_decoder(integrate_features(w_c, f_a))  # Eq. (6): C(r) = MLP_a(f_a(r))
-    return rgb, depth, sdf
+    if volume_rendering:  # the ablation: decode every sample's colour, then composite
+        return integrate_features(w_c, model.color_decoder(f_a)), depth, sdf
+    return model.color_decoder(integrate_features(w_c, f_a)), depth, sdf  # Eq. (6)
 
 
 # %% ---- Sec. 3.3: losses ----
@@ -278,7 +282,8 @@ def render_pixels(model, cfg, K, uv, c2w, D, gen):
     z_vals = sample_z(D, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
                       halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=gen)
     return (*render_rays(model, rays_o, rays_d, z_vals, beta=cfg.beta,
-                         detach_color_weights=cfg.detach_color_weights), z_vals)
+                         detach_color_weights=cfg.detach_color_weights,
+                         volume_rendering=cfg.volume_rendering), z_vals)
 
 def frame_loss(model, cfg, K, uv, c2w, C, D, weights, outlier, gen):
     """Loss of Eq. (11) and its five terms for pixels uv (R, 2) seen from c2w (R, 4, 4) with
@@ -348,8 +353,8 @@ def map_window(model, cfg, K, colours, depths, c2w, iters, n_fixed, gen):
     n_frames = len(c2w)
     xi = torch.zeros(n_frames, 6, device=c2w.device, requires_grad=n_frames > n_fixed)
     free = (torch.arange(n_frames, device=c2w.device) >= n_fixed).float()[:, None]  # (F, 1)
-    grids = [p for field in (model.geo, model.app) for p in field.parameters()]
-    decoders = [*model.geo_decoder.parameters(), *model.color_decoder.parameters()]
+    grids = [p for name, p in model.named_parameters() if "decoder" not in name]  # each once
+    decoders = [p for name, p in model.named_parameters() if "decoder" in name]
     opt = torch.optim.Adam([{"params": grids, "lr": cfg.map_lr_grid},  # fresh every call
                             {"params": decoders, "lr": cfg.map_lr_mlp},  # (as the authors)
                             {"params": [xi], "lr": cfg.map_lr_pose}], betas=cfg.map_betas)
@@ -435,9 +440,8 @@ def run(cfg, scene, out_dir, log=print):
     wall = time.perf_counter() - start
     est = torch.stack(est).cpu().double().numpy()
     metrics = {"n_frames": len(ids), "n_params": n_params, "n_params_2e20": n_params / 2 ** 20,
-               "wall_s": wall, "fps": len(ids) / wall,
-               "track_ms_per_iter": 1e3 * clock[0] / max(clock[1], 1),
-               "map_ms_per_iter": 1e3 * clock[2] / max(clock[3], 1)}
+               "wall_s": wall, "fps": len(ids) / wall, "track_ms_per_iter": 1e3 * clock[0] /
+               max(clock[1], 1), "map_ms_per_iter": 1e3 * clock[2] / max(clock[3], 1)}
     if gt is not None:  # traj_gt.txt and ATE over the frames with finite ground truth
         gt, ok = gt.double().numpy(), torch.isfinite(gt).all(2).all(1).numpy()
         with open(os.path.join(out_dir, "traj_gt.txt"), "w") as f:
@@ -575,8 +579,7 @@ def reconstruct(cfg, scene, ids, model, est, out_dir, gt_mesh=None):
 # %% ---- Data: scene layouts ----
 @dataclasses.dataclass
 class Scene:
-    """An RGB-D sequence: image files, K = (fx, fy, cx, cy), ground-truth camera-to-world poses
-    (N, 4, 4) in OpenCV axes or None, bound (3, 2) in metres, Config overrides, timestamps."""
+    """An RGB-D sequence; poses: ground-truth camera-to-world (N, 4, 4), OpenCV axes, or None."""
     name: str
     colour_paths: list
     depth_paths: list
@@ -600,9 +603,7 @@ def load_replica(path):
     """Replica as preprocessed by NICE-SLAM: results/frame*.{jpg,png}, results/depth*.png and
     traj.txt (a camera-to-world 4x4 a line), with camera and bound from scene.json."""
     meta, meta_path, res = dict(REPLICA_CAMERA), os.path.join(path, "scene.json"), f"{path}/results"
-    if os.path.exists(meta_path):
-        with open(meta_path) as f:
-            meta.update(json.load(f))
+    meta.update(json.loads(Path(meta_path).read_text()) if os.path.exists(meta_path) else {})
     colour = sorted(glob.glob(f"{res}/frame*.jpg") + glob.glob(f"{res}/frame*.png"))
     depth = sorted(glob.glob(f"{res}/depth*.png"))
     if not colour or len(colour) != len(depth):
@@ -765,13 +766,11 @@ def summary(m, name):
     """The closing table: a row laid out like the paper's Table 1 (plus PSNR, ATE), then cost."""
     cols = [k for k in ("acc_cm", "comp_cm", "comp_ratio_pct", "depth_l1_cm", "psnr_db",
                         "ate_rmse_cm") if k in m]
-    return "\n".join(["", f"  {'scene':<10}" + "".join(f"{k:>15}" for k in cols),
-                      f"  {name:<10}" + "".join(f"{m[k]:>15.3f}" for k in cols), "",
-                      f"  tracking {m['track_ms_per_iter']:.1f} ms/iter, mapping "
-                      f"{m['map_ms_per_iter']:.1f} ms/iter, {m['fps']:.2f} frames/s over "
-                      f"{m['n_frames']} frames; {m['wall_s']:.1f} s in all",
-                      f"  {m['n_params']:,} parameters ({m['n_params_2e20']:.2f} x 2^20: the "
-                      f"paper's Table 5 'MB')"])
+    cost = (f"tracking {m['track_ms_per_iter']:.1f} ms/iter, mapping {m['map_ms_per_iter']:.1f} "
+            f"ms/iter, {m['fps']:.2f} frames/s, {m['wall_s']:.1f} s in all, {m['n_params']:,} "
+            f"parameters ({m['n_params_2e20']:.2f} x 2^20, the paper's Table 5 'MB')")
+    return (f"\n  {'scene':<10}" + "".join(f"{k:>15}" for k in cols) + f"\n  {name:<10}"
+            + "".join(f"{m[k]:>15.3f}" for k in cols) + f"\n\n  {cost}")
 
 def main(argv=None):
     args = vars(build_parser().parse_args(argv))

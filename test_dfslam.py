@@ -115,6 +115,64 @@ def test_parameter_count_is_independent_of_scene_size():
     assert count(room0 * 2) == count(room0) == count(room0 * 4)
 
 
+def test_parameter_count_matches_the_papers_table5_and_fig7():
+    """Table 5's "10.15 MB" is the parameter count / 2^20 at ESLAM's room0 bound; Fig. 7: the
+    count does not grow with the scene (cubes of 5, 10, 20 and 40 m)."""
+    cfg = dfslam.Config(geo_hidden=0)
+    count = lambda b: sum(p.numel() for p in dfslam.SceneModel(cfg, b).parameters())
+    eslam_room0 = [[-1.9, 7.9], [-2.2, 4.5], [-2.5, 2.3]]
+    assert count(eslam_room0) == 10_646_962 and round(10_646_962 / 2 ** 20, 2) == 10.15
+    cubes = [count([[0, m]] * 3) for m in (5, 10, 20, 40)]
+    assert len(set(cubes)) == 1
+
+
+# ---- the paper's ablations (Tables 6-8) as Config switches ----------------------------------
+def ray_batch(g):
+    o = torch.zeros(64, 3)
+    d = torch.nn.functional.normalize(torch.randn(64, 3, generator=g), dim=-1)
+    return o, d, torch.sort(torch.rand(64, 16, generator=g) * 0.9, -1).values
+
+
+def test_shared_grids_let_the_colour_loss_reach_the_geometry():
+    g = torch.Generator().manual_seed(8)
+    for shared in (False, True):
+        model = dfslam.SceneModel(small_cfg(shared_grids=shared), [[-1, 1]] * 3)
+        rgb, _, _ = dfslam.render_rays(model, *ray_batch(g), beta=10.0, detach_color_weights=True)
+        ((rgb - 0.3) ** 2).mean().backward()
+        grad = model.geo.coeff.grad
+        assert (grad is not None and grad.abs().sum() > 0) == shared
+        assert (model.app is model.geo) == shared
+    separate = sum(p.numel() for p in dfslam.SceneModel(small_cfg(), [[-1, 1]] * 3).parameters())
+    shared = sum(p.numel() for p in model.parameters())
+    assert shared < 0.55 * separate  # one grid set instead of two
+
+
+def test_single_level_basis_keeps_the_parameter_budget():
+    room0 = [[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]]
+    full = dfslam.SceneModel(dfslam.Config(), room0)
+    single = dfslam.SceneModel(dfslam.Config(basis_dims=(18,), basis_resos=(128,),
+                                             freq_bands=(8.0,)), room0)
+    assert len(single.geo.basis) == 1 and single.geo.basis[0].shape[1] == 18
+    n_full, n_single = (sum(p.numel() for p in m.parameters()) for m in (full, single))
+    assert abs(n_single - n_full) / n_full < 0.05
+    # the single level keeps the finest resolution: period / cells the same as the finest level
+    cell = lambda m: (m.geo.periods[-1] / (m.geo.basis[-1].shape[-1] - 1)).item()
+    assert abs(cell(single) / cell(full) - 1) < 0.05
+
+
+def test_volume_rendering_equals_feature_integration_only_for_a_linear_decoder():
+    g = torch.Generator().manual_seed(9)
+    model = dfslam.SceneModel(small_cfg(), [[-1, 1]] * 3)
+    for p in model.app.parameters():
+        p.data = torch.randn(p.shape, generator=g)
+    rays = ray_batch(g)
+    render = lambda vr: dfslam.render_rays(model, *rays, beta=10.0, detach_color_weights=True,
+                                           volume_rendering=vr)[0]
+    assert (render(True) - render(False)).abs().max() > 1e-3  # GELU and sigmoid: they differ
+    model.color_decoder = torch.nn.Linear(18, 3, bias=False)
+    torch.testing.assert_close(render(True), render(False))
+
+
 def test_basis_resolutions_rise_linearly_and_fill_the_budget():
     cfg = dfslam.Config()
     cells = dfslam.cells_by_aspect(32 ** 3, [11.8, 8.7, 6.8])
