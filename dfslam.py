@@ -596,13 +596,11 @@ class Scene:
 class InputError(Exception):
     """Bad input: main prints the message (naming the file) and exits with status 2."""
 
-REPLICA_CAMERA = {"H": 680, "W": 1200, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5,
-                  "depth_scale": 6553.5}  # NICE-SLAM's preprocessed Replica
-
 def load_replica(path):
     """Replica as preprocessed by NICE-SLAM: results/frame*.{jpg,png}, results/depth*.png and
-    traj.txt (a camera-to-world 4x4 a line), with camera and bound from scene.json."""
-    meta, meta_path, res = dict(REPLICA_CAMERA), os.path.join(path, "scene.json"), f"{path}/results"
+    traj.txt (a camera-to-world 4x4 a line); scene.json's camera replaces the default below."""
+    meta = dict(H=680, W=1200, fx=600.0, fy=600.0, cx=599.5, cy=339.5, depth_scale=6553.5)
+    meta_path, res = os.path.join(path, "scene.json"), f"{path}/results"
     meta.update(json.loads(Path(meta_path).read_text()) if os.path.exists(meta_path) else {})
     colour = sorted(glob.glob(f"{res}/frame*.jpg") + glob.glob(f"{res}/frame*.png"))
     depth = sorted(glob.glob(f"{res}/depth*.png"))
@@ -746,7 +744,7 @@ def build_parser():
         d = f.default
         boolean = lambda text: ("false", "true").index(text.lower()) == 1  # ValueError: exit 2
         kw = ({"type": boolean} if isinstance(d, bool) else
-              {"type": type(d[0]), "nargs": len(d)} if isinstance(d, tuple) else {"type": type(d)})
+              {"type": type(d[0]), "nargs": "+"} if isinstance(d, tuple) else {"type": type(d)})
         ap.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=argparse.SUPPRESS,
                         help=f"{notes.get(f.name, '')} [default {d}]", **kw)
     return ap
@@ -756,7 +754,10 @@ def as_config(values, source="config"):
     unknown = set(values) - {f.name for f in dataclasses.fields(Config)}
     if unknown:
         raise InputError(f"{source}: unknown config key(s) {sorted(unknown)}")
-    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    if len({len(cfg.basis_dims), len(cfg.basis_resos), len(cfg.freq_bands)}) > 1:
+        raise InputError(f"{source}: basis_dims, basis_resos and freq_bands: one value a level")
+    return cfg
 
 def resolve_config(scene, flags):
     """Config defaults, then the scene's own 'config' (scene.json), then command-line flags."""

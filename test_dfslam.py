@@ -557,3 +557,5 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
     assert "no such folder" in capsys.readouterr().err
     assert dfslam.main(["--scene", str(tmp_path)]) == 2
     assert "not a known layout" in capsys.readouterr().err
+    assert dfslam.main(["--scene", TINY, "--basis-dims", "18"]) == 2  # resos, bands not given
+    assert "one value a level" in capsys.readouterr().err
