@@ -162,9 +162,13 @@ def test_single_level_basis_keeps_the_parameter_budget():
 
 def test_volume_rendering_equals_feature_integration_only_for_a_linear_decoder():
     g = torch.Generator().manual_seed(9)
+    torch.manual_seed(9)  # the decoders' default initialisation
     model = dfslam.SceneModel(small_cfg(), [[-1, 1]] * 3)
     for p in model.app.parameters():
         p.data = torch.randn(p.shape, generator=g)
+    model.geo_decoder = torch.nn.Linear(18, 1)  # s = 0.3 everywhere: weights spread along rays
+    torch.nn.init.zeros_(model.geo_decoder.weight)
+    torch.nn.init.constant_(model.geo_decoder.bias, 0.3)
     rays = ray_batch(g)
     render = lambda vr: dfslam.render_rays(model, *rays, beta=10.0, detach_color_weights=True,
                                            volume_rendering=vr)[0]
@@ -389,7 +393,7 @@ def test_pixel_rays_put_samples_at_sensor_depth():
 # ---- mapping window and evaluation ----------------------------------------------------------
 def test_window_ranks_keyframes_by_overlap():
     K, H, W = (50.0, 50.0, 31.5, 23.5), 48, 64
-    pts = torch.rand(200, 3) * torch.tensor([1.0, 0.8, 0.2]) + torch.tensor([-0.5, -0.4, 2.0])
+    pts = torch.rand(200, 3, generator=torch.Generator().manual_seed(10)) * torch.tensor([1.0, 0.8, 0.2]) + torch.tensor([-0.5, -0.4, 2.0])
     poses = []
     for shift in (0.0, 3.0, 1.4, 1.0, 0.0):  # x offsets; the 2nd camera sees nothing
         T = torch.eye(4)
