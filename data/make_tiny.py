@@ -4,7 +4,7 @@ A room (the inside of a box) holding four objects of different shapes, each with
 texture that has real photometric gradients (smooth value noise, stripes, checkers) and fixed
 Lambertian shading, so colour is a function of the surface point alone and is the same from
 every view. Frames are rendered by sphere tracing the analytic signed distance function from a
-pinhole camera moving smoothly (about 1.5-2.5 cm and 1-1.5 degrees a frame).
+pinhole camera moving smoothly (1.6-2.4 cm and 0.9-1.4 degrees a frame for the default 40).
 
 Written in the Replica layout that NICE-SLAM's preprocessing uses:
     results/frame000000.png   colour, 8-bit RGB, lossless
@@ -136,7 +136,7 @@ def look(yaw, pitch, roll):
 
 
 def trajectory(n):
-    """A smooth walk: ~1.7 cm and ~1.2 degrees a frame, swaying and bobbing, inside the room."""
+    """A smooth walk, about 2 cm and 1 degree a frame, swaying and bobbing, inside the room."""
     i = np.arange(n, dtype=float)
     pos = np.stack([-0.9 + 0.015 * i, 0.25 * np.sin(i / 14.0), 1.25 + 0.06 * np.sin(i / 9.0)], 1)
     yaw = np.deg2rad(25.0 - 1.0 * i + 4.0 * np.sin(i / 11.0))
