@@ -229,7 +229,8 @@ def test_fitted_plane_surface_within_1mm():
     n = torch.tensor([0.3, -0.2, -1.0]) / torch.tensor([0.3, -0.2, -1.0]).norm()
 
     def depth_of(uv):  # z-depth of the plane n.x = -1.5 seen from the identity camera
-        d = torch.stack([(uv[:, 0] - K[2]) / K[0], (uv[:, 1] - K[3]) / K[1], torch.ones(len(uv))], -1)
+        d = torch.stack([(uv[:, 0] - K[2]) / K[0], (uv[:, 1] - K[3]) / K[1],
+                         torch.ones(len(uv))], -1)
         return 1.5 / -(d @ n)
 
     opt = torch.optim.Adam(model.parameters(), lr=0.02, betas=cfg.map_betas)
@@ -335,7 +336,8 @@ def rodrigues(xi):
     th = phi.norm()
     Kx = dfslam.hat(torch.cat([torch.zeros(3, dtype=xi.dtype), phi / th]))[:3, :3]
     R = torch.eye(3, dtype=xi.dtype) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
-    V = torch.eye(3, dtype=xi.dtype) + (1 - math.cos(th)) / th * Kx + (th - math.sin(th)) / th * Kx @ Kx
+    V = (torch.eye(3, dtype=xi.dtype) + (1 - math.cos(th)) / th * Kx
+         + (th - math.sin(th)) / th * Kx @ Kx)
     T = torch.eye(4, dtype=xi.dtype)
     T[:3, :3], T[:3, 3] = R, V @ rho
     return T
@@ -356,7 +358,8 @@ def test_constant_velocity_is_exact_on_uniform_motion():
     for _ in range(5):
         traj.append(A @ traj[-1])  # the same world-frame motion every frame
     for i in range(2, 6):
-        torch.testing.assert_close(dfslam.const_velocity(traj[i - 1], traj[i - 2]), traj[i])  # Eq. (12)
+        torch.testing.assert_close(dfslam.const_velocity(traj[i - 1], traj[i - 2]),
+                                   traj[i])  # Eq. (12)
     body = [T0 @ torch.linalg.matrix_power(A, k) for k in range(4)]  # same motion, body frame
     torch.testing.assert_close(dfslam.const_velocity(body[2], body[1]), body[3])
 
@@ -393,7 +396,8 @@ def test_pixel_rays_put_samples_at_sensor_depth():
 # ---- mapping window and evaluation ----------------------------------------------------------
 def test_window_ranks_keyframes_by_overlap():
     K, H, W = (50.0, 50.0, 31.5, 23.5), 48, 64
-    pts = torch.rand(200, 3, generator=torch.Generator().manual_seed(10)) * torch.tensor([1.0, 0.8, 0.2]) + torch.tensor([-0.5, -0.4, 2.0])
+    pts = torch.rand(200, 3, generator=torch.Generator().manual_seed(10))
+    pts = pts * torch.tensor([1.0, 0.8, 0.2]) + torch.tensor([-0.5, -0.4, 2.0])
     poses = []
     for shift in (0.0, 3.0, 1.4, 1.0, 0.0):  # x offsets; the 2nd camera sees nothing
         T = torch.eye(4)
@@ -563,3 +567,16 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
     assert "not a known layout" in capsys.readouterr().err
     assert dfslam.main(["--scene", TINY, "--basis-dims", "18"]) == 2  # resos, bands not given
     assert "one value a level" in capsys.readouterr().err
+
+
+def test_make_tiny_regenerates_the_bundled_scene(tmp_path):
+    import importlib.util
+    path = os.path.join(HERE, "data", "make_tiny.py")
+    spec = importlib.util.spec_from_file_location("make_tiny", path)
+    make_tiny = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_tiny)
+    make_tiny.main(["--out", str(tmp_path), "--frames", "2"])  # the same first two frames
+    for name in ("results/frame000001.png", "results/depth000001.png", "mesh_gt.ply", "scene.json"):
+        assert (tmp_path / name).read_bytes() == open(os.path.join(TINY, name), "rb").read(), name
+    first = open(os.path.join(TINY, "traj.txt")).read().splitlines()[:2]
+    assert (tmp_path / "traj.txt").read_text().splitlines() == first
