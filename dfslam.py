@@ -160,15 +160,27 @@ def dct_atoms(channels, reso):
             for k in picks]
     return torch.stack([v / v.norm() for v in vols])[None]
 
-def trilinear(grid, u, align_corners, padding_mode="zeros"):
-    """Trilinear lookup of grid (1, C, D, H, W) at u (P, 3) in [-1, 1], (x, y, z) -> (W, H, D)."""
-    out = F.grid_sample(grid, u.view(1, 1, 1, -1, 3), mode="bilinear",
-                        padding_mode=padding_mode, align_corners=align_corners)
-    return out.view(grid.shape[1], -1).t()  # (P, C)
+def trilinear(grid, pos):
+    """Trilinear lookup of grid (1, C, D, H, W) at pos (P, 3) = (x, y, z) in cells, clamped to the
+    grid -> (P, C): F.grid_sample(grid, ..., align_corners=True, padding_mode="border") (a test
+    checks it), done as two bilinear lookups in the z-slices stacked into one (D H, W) image,
+    because torch's 2-D sampler is vectorised on CPU and its 3-D one is not. The points are split
+    over the CPU threads, which the sampler parallelises."""
+    _, C, D, H, W = grid.shape
+    pos = pos.clamp(pos.new_zeros(3), pos.new_tensor([W - 1, H - 1, D - 1]))
+    z0 = pos[:, 2].detach().floor().clamp(max=D - 2)  # the slice below each point (P,)
+    rows = torch.stack([z0, z0 + 1]) * H + pos[:, 1]  # (2, P) in the stacked image
+    xy = torch.stack([pos[:, 0].expand_as(rows) / (W - 1), rows / (D * H - 1)], -1) * 2 - 1
+    m, P = torch.get_num_threads() if pos.device.type == "cpu" else 1, len(pos)
+    xy = F.pad(xy, (0, 0, 0, -P % m)).view(2, m, -1, 2).transpose(0, 1)  # (m, 2, P / m, 2)
+    image = grid.view(1, C, D * H, W).expand(m, -1, -1, -1)  # a view: no copy
+    v = F.grid_sample(image, xy, align_corners=True)  # (m, C, 2, P / m)
+    v = v.permute(1, 2, 0, 3).reshape(C, 2, -1)[:, :, :P]  # (C, 2, P)
+    return (v[:, 0] + (pos[:, 2] - z0) * (v[:, 1] - v[:, 0])).t()
 
 def periodic_coords(x, origin, period):
-    """The authors' sawtooth map: basis grids tile the scene with the given period (P, 3)."""
-    return (torch.remainder(x - origin, period) / (period / 2) - 1).clamp(-1, 1)
+    """The authors' sawtooth map: where in its tile each point (P, 3) lies, in [0, 1)."""
+    return torch.remainder(x - origin, period) / period
 
 class FactorGrids(nn.Module):
     """One set of factor grids: multi-level basis grids B^l times one coefficient grid C."""
@@ -182,9 +194,10 @@ class FactorGrids(nn.Module):
     def forward(self, x):
         """Feature f(x) = b(x) * c(x), per channel, at world points x (P, 3) -> (P, F)."""
         lo, hi = self.bound[:, 0], self.bound[:, 1]
-        b = torch.cat([trilinear(B, periodic_coords(x, lo, p), align_corners=True)
-                       for B, p in zip(self.basis, self.periods)], -1)  # (P, F)
-        c = trilinear(self.coeff, 2 * (x - lo) / (hi - lo) - 1, False, "border")  # (P, F)
+        cells = lambda grid: x.new_tensor(grid.shape[:1:-1])  # (W, H, D)
+        b = torch.cat([trilinear(B, periodic_coords(x, lo, p) * (cells(B) - 1))
+                       for B, p in zip(self.basis, self.periods)], -1)  # (P, F); tiles share edges
+        c = trilinear(self.coeff, (x - lo) / (hi - lo) * cells(self.coeff) - 0.5)  # cell centres
         return b * c
 
 class SceneModel(nn.Module):

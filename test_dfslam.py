@@ -58,23 +58,46 @@ def small_cfg(**kw):
 
 
 # ---- Sec. 3.1: factor grids -----------------------------------------------------------------
-@pytest.mark.parametrize("align_corners,border", [(True, False), (False, True)])
-def test_trilinear_matches_hand_lookup(align_corners, border):
+def test_trilinear_matches_hand_lookup():
     g = torch.Generator().manual_seed(1)
     grid = torch.randn(1, 3, 4, 5, 6, generator=g, dtype=torch.float64)
-    u = torch.rand(40, 3, generator=g, dtype=torch.float64) * 2.4 - 1.2  # some outside [-1, 1]
-    if align_corners:
-        u = u.clamp(-1, 1)  # the basis lookup always clamps (periodic map)
-    fast = dfslam.trilinear(grid, u, align_corners, "border" if border else "zeros")
-    slow = torch.stack([slow_trilinear(grid, p, align_corners, border) for p in u])
+    size = torch.tensor([6, 5, 4], dtype=torch.float64)  # (W, H, D)
+    pos = torch.rand(40, 3, generator=g, dtype=torch.float64) * (size + 2) - 1  # some outside
+    fast = dfslam.trilinear(grid, pos)
+    u = 2 * pos / (size - 1) - 1  # the same points in grid_sample's align_corners=True units
+    slow = torch.stack([slow_trilinear(grid, p, True, border=True) for p in u])
     torch.testing.assert_close(fast, slow)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_trilinear_mosaic_equals_3d_grid_sample_with_gradients(threads):
+    """The mosaic lookup against the readable one it replaces: values and both gradients."""
+    g = torch.Generator().manual_seed(5)
+    grid = torch.randn(1, 2, 7, 5, 6, generator=g, dtype=torch.float64)  # 7 slices: a padded mosaic
+    size = torch.tensor([6, 5, 7], dtype=torch.float64)
+    pos = torch.rand(41, 3, generator=g, dtype=torch.float64) * (size - 1)  # 41: uneven split
+    cotangent = torch.randn(41, 2, generator=g, dtype=torch.float64)
+    results = []
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for lookup in (dfslam.trilinear, lambda G, p: torch.nn.functional.grid_sample(
+                G, (2 * p / (size - 1) - 1).view(1, 1, 1, -1, 3), align_corners=True,
+                padding_mode="border").view(2, -1).t()):
+            G, p = grid.clone().requires_grad_(), pos.clone().requires_grad_()
+            out = lookup(G, p)
+            out.backward(cotangent)
+            results.append((out, G.grad, p.grad))
+    finally:
+        torch.set_num_threads(before)
+    for fast, slow in zip(*results):
+        torch.testing.assert_close(fast, slow)
 
 
 def test_trilinear_at_grid_nodes_returns_node_values():
     grid = torch.arange(2 * 3 * 4 * 5, dtype=torch.float32).view(1, 2, 3, 4, 5)
-    # node (x=4, y=1, z=2) with align_corners=True sits at u = 2 * idx / (size - 1) - 1
-    u = torch.tensor([[2 * 4 / 4 - 1, 2 * 1 / 3 - 1, 2 * 2 / 2 - 1]])
-    torch.testing.assert_close(dfslam.trilinear(grid, u, True)[0], grid[0, :, 2, 1, 4])
+    pos = torch.tensor([[4.0, 1.0, 2.0]])  # node (x=4, y=1, z=2)
+    torch.testing.assert_close(dfslam.trilinear(grid, pos)[0], grid[0, :, 2, 1, 4])
 
 
 def test_periodic_coords_tile_the_scene():
@@ -83,10 +106,10 @@ def test_periodic_coords_tile_the_scene():
     u = dfslam.periodic_coords(x, origin, period)
     torch.testing.assert_close(u, dfslam.periodic_coords(x + period, origin, period), atol=1e-5,
                                rtol=0)
-    assert u.min() >= -1 and u.max() <= 1
-    # a point a quarter period in sits a quarter of the way across the grid
+    assert u.min() >= 0 and u.max() < 1
+    # a point a quarter period in sits a quarter of the way across its tile
     torch.testing.assert_close(dfslam.periodic_coords(torch.full((1, 3), 0.175), origin, period),
-                               torch.full((1, 3), -0.5))
+                               torch.full((1, 3), 0.25))
 
 
 def test_feature_is_basis_times_coefficient_and_sdf_is_eq1():
