@@ -32,6 +32,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from PIL import Image, ImageDraw
+from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from skimage import draw, measure
@@ -93,11 +94,29 @@ class Config:
     eval_every: int = 4  # re-render every k-th input view for depth L1 and PSNR
     n_pictures: int = 3  # input | rendered | error pictures written
     render_chunk: int = 8192  # rays per batch when rendering whole images
-    # -- run
+    # -- input
     frames: int = 0  # use the first N frames (0 = all)
     stride: int = 1  # use every k-th frame
+    downscale: int = 1  # shrink images and intrinsics together by this factor
+    crop_edge: int = 0  # pixels cut from every border first (authors: TUM 8, ScanNet 10)
+    bound_margin: float = 1.0  # metres added around a bound estimated from the first frame
+    # -- run
     seed: int = 0  # same seed, same device: the same trajectory
     device: str = "auto"  # auto = cuda, then mps, then cpu
+
+
+# Per-dataset settings: the paper's Sec. 4 (iterations; tr = 6 cm and 2000 / 4000 pixels for all),
+# the authors' configs where it is silent (their SDF weight varies per scene: TUM fr1 6000, fr2 250,
+# fr3 2000; ScanNet 200-500). Picked by the scene's layout, or by --preset.
+PRESETS = {
+    "replica": {},  # the defaults above
+    "tum": dict(track_iters=15, map_iters=30, n_strat=48, detach_color_weights=False,
+                track_lr_trans=0.005, track_lr_rot=0.005, map_lr_grid=0.005, crop_edge=8,
+                track_weights=(5.0, 0.1, 10.0, 2000.0, 50.0), map_weights=(5.0, 0.1, 5.0, 2000.0, 10.0)),
+    "scannet": dict(track_iters=15, map_iters=30, n_strat=48, detach_color_weights=False,
+                    track_lr_trans=0.0005, track_lr_rot=0.005, crop_edge=10, mesh_voxel=0.02,
+                    track_weights=(5.0, 0.1, 10.0, 500.0, 50.0), map_weights=(5.0, 0.1, 5.0, 500.0, 10.0)),
+}
 
 
 # %% ---- Preliminaries: poses and rays ----
@@ -429,7 +448,7 @@ def run(cfg, scene, out_dir, log=print):
             colour, depth = (t.to(device) for t in read_frame(scene, i))
             has_depth = bool((depth > 0).any())  # without it: constant velocity, no mapping
             t0 = time.perf_counter()
-            track_loss = map_loss = "-"
+            track_loss, map_loss = "-" if has_depth else "no depth", "-"
             if n == 0:
                 T = (gt[0] if gt is not None else torch.eye(4)).to(device)  # the map's origin
             else:
@@ -582,82 +601,225 @@ def reconstruct(cfg, scene, ids, model, est, out_dir, gt_mesh=None):
             iio.imwrite(os.path.join(out_dir, f"view_{ids[n]:06d}.png"), view_picture(
                 *(t.cpu().numpy() for t in (colour, rgb_hat, depth, d_hat)), cfg.tr))
     metrics.update(depth_l1_cm=float(np.mean(l1)), psnr_db=float(np.mean(psnr)))
-    if scene.poses is not None:
+    ok = None if scene.poses is None else np.isfinite(scene.poses[ids]).all((1, 2))
+    if ok is not None and ok.sum() > 2:
         iio.imwrite(os.path.join(out_dir, "trajectory.png"),
-                    trajectory_picture(est[:, :3, 3], scene.poses[ids][:, :3, 3]))
+                    trajectory_picture(est[ok, :3, 3], scene.poses[ids][ok, :3, 3]))
     save_map(os.path.join(out_dir, "map.pt"), model, cfg, est)
     return metrics
 
 
 # %% ---- Data: scene layouts ----
+CAMERAS = {  # each layout's standard camera: NICE-SLAM's Replica, TUM's freiburg 1-3, ScanNet's
+    "replica": dict(H=680, W=1200, fx=600.0, fy=600.0, cx=599.5, cy=339.5, depth_scale=6553.5),
+    "freiburg1": dict(H=480, W=640, fx=517.3, fy=516.5, cx=318.6, cy=255.3, depth_scale=5000.0),
+    "freiburg2": dict(H=480, W=640, fx=520.9, fy=521.0, cx=325.1, cy=249.7, depth_scale=5000.0),
+    "freiburg3": dict(H=480, W=640, fx=535.4, fy=539.2, cx=320.1, cy=247.6, depth_scale=5000.0),
+    "scannet": dict(H=480, W=640, fx=577.590698, fy=578.729797, cx=318.905426, cy=242.683609,
+                    depth_scale=1000.0)}
+TUM_DISTORTION = {"freiburg1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),  # OpenCV k1 k2 p1 p2 k3
+                  "freiburg2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)}  # (colour only)
+TUM_MAX_DT = 0.08  # s: the peers' tolerance when pairing RGB with depth and pose timestamps
+
 @dataclasses.dataclass
 class Scene:
-    """An RGB-D sequence; poses: ground-truth camera-to-world (N, 4, 4), OpenCV axes, or None."""
+    """An RGB-D sequence, whatever its layout. poses: ground-truth camera-to-world (N, 4, 4) in
+    OpenCV axes (x right, y down, z forward), NaN where unknown, or None. H, W, K = (fx, fy, cx,
+    cy) describe the frames read_frame returns (after prepare_scene's crop and downscale)."""
     name: str
+    layout: str  # replica, tum or scannet: picks the preset
     colour_paths: list
     depth_paths: list
-    depth_scale: float
+    timestamps: list  # traj_est.txt's first column: TUM's own, else the frame index
+    poses: np.ndarray
     H: int
     W: int
     K: tuple
-    poses: np.ndarray
-    bound: np.ndarray
-    config: dict
-    timestamps: list
+    depth_scale: float
+    bound: np.ndarray  # (3, 2) metres, or None: prepare_scene estimates one
+    config: dict  # Config overrides from scene.json
     gt_mesh: str = None
+    distortion: tuple = None  # (fx, fy, cx, cy, k1, k2, p1, p2, k3) of the source colour camera
+    colour_to_depth: bool = False  # colour is resized to the depth's size (ScanNet)
+    crop: int = 0
+    downscale: int = 1
 
 class InputError(Exception):
     """Bad input: main prints the message (naming the file) and exits with status 2."""
 
-def load_replica(path):
-    """Replica as preprocessed by NICE-SLAM: results/frame*.{jpg,png}, results/depth*.png and
-    traj.txt (a camera-to-world 4x4 a line); scene.json's camera replaces the default below."""
-    meta = dict(H=680, W=1200, fx=600.0, fy=600.0, cx=599.5, cy=339.5, depth_scale=6553.5)
-    meta_path, res = os.path.join(path, "scene.json"), f"{path}/results"
-    meta.update(json.loads(Path(meta_path).read_text()) if os.path.exists(meta_path) else {})
-    colour = sorted(glob.glob(f"{res}/frame*.jpg") + glob.glob(f"{res}/frame*.png"))
-    depth = sorted(glob.glob(f"{res}/depth*.png"))
+def read_table(path, dtype=float):
+    """A text table ('#' lines are comments), its errors named after the file -> (N, columns)."""
+    try:
+        rows = [ln.split() for ln in Path(path).read_text().splitlines()
+                if ln.strip() and not ln.lstrip().startswith("#")]
+        return np.array(rows, dtype).reshape(len(rows), -1)
+    except (ValueError, OSError) as e:
+        raise InputError(f"{path}: {e}") from None
+
+def make_scene(path, layout, camera, colour, depth, stamps, poses, **extra):
+    """The Scene of a reader's files: scene.json, if there, overrides the layout's camera and adds
+    a bound and Config overrides; mesh_gt.ply beside it is the ground-truth mesh."""
     if not colour or len(colour) != len(depth):
-        raise InputError(f"{res}: {len(colour)} colour and {len(depth)} depth frames")
-    poses, traj, mesh = None, os.path.join(path, "traj.txt"), os.path.join(path, "mesh_gt.ply")
+        raise InputError(f"{path}: {len(colour)} colour and {len(depth)} depth frames")
+    meta_path, mesh = os.path.join(path, "scene.json"), os.path.join(path, "mesh_gt.ply")
+    try:
+        meta = {**camera, **(json.loads(Path(meta_path).read_text()) if os.path.exists(meta_path)
+                             else {})}
+    except ValueError as e:
+        raise InputError(f"{meta_path}: not valid JSON ({e})") from None
+    keys = ("H", "W", "fx", "fy", "cx", "cy", "depth_scale")
+    if set(meta) - {*keys, "bound", "config"} or set(keys) - set(meta):
+        raise InputError(f"{meta_path}: needs {list(keys)} for this camera, may have 'bound' and "
+                         f"'config', has {sorted(meta)}")
+    K = tuple(float(meta[k]) for k in ("fx", "fy", "cx", "cy"))
+    if extra.get("distortion"):
+        extra["distortion"] = K + extra["distortion"]
+    return Scene(os.path.basename(os.path.normpath(path)), layout, colour, depth, stamps, poses,
+                 int(meta["H"]), int(meta["W"]), K, float(meta["depth_scale"]),
+                 np.array(meta["bound"], float) if "bound" in meta else None,
+                 meta.get("config", {}), mesh if os.path.exists(mesh) else None, **extra)
+
+def load_replica(path):
+    """Replica as NICE-SLAM preprocessed it: results/frame*.{jpg,png}, results/depth*.png and
+    traj.txt (a camera-to-world 4x4 a line, optional)."""
+    res = os.path.join(path, "results")
+    colour = sorted(glob.glob(f"{res}/frame*.jpg") + glob.glob(f"{res}/frame*.png"))
+    depth, traj, poses = sorted(glob.glob(f"{res}/depth*.png")), os.path.join(path, "traj.txt"), None
     if os.path.exists(traj):
-        rows = np.loadtxt(traj, ndmin=2)
+        rows = read_table(traj)
         if rows.shape[1] != 16 or len(rows) < len(colour):
             raise InputError(f"{traj}: {len(rows)} lines of {rows.shape[1]} numbers for "
                              f"{len(colour)} frames (want 16 a line)")
         poses = rows[:len(colour)].reshape(-1, 4, 4)
-    if "bound" not in meta:
-        raise InputError(f"{meta_path}: no 'bound' [[xmin, xmax], [ymin, ymax], [zmin, zmax]]")
-    return Scene(os.path.basename(os.path.normpath(path)), colour, depth,
-                 float(meta["depth_scale"]), int(meta["H"]), int(meta["W"]),
-                 tuple(float(meta[k]) for k in ("fx", "fy", "cx", "cy")), poses,
-                 np.array(meta["bound"], float), meta.get("config", {}), list(range(len(colour))),
-                 mesh if os.path.exists(mesh) else None)
+    return make_scene(path, "replica", CAMERAS["replica"], colour, depth,
+                      list(range(len(colour))), poses)
+
+def nearest(t, ref):
+    """Index of the nearest entry of sorted ref (M,) to each t (N,), and its distance."""
+    j = np.clip(np.searchsorted(ref, t), 1, len(ref) - 1)
+    j -= (t - ref[j - 1]) < (ref[j] - t)
+    return j, np.abs(ref[j] - t)
+
+def load_tum(path):
+    """TUM RGB-D: rgb.txt, depth.txt, groundtruth.txt ('t tx ty tz qx qy qz qw', optional); each
+    RGB frame takes the nearest depth and pose within TUM_MAX_DT; camera by freiburg1/2/3 in the
+    folder name (or scene.json)."""
+    rgb, dep = (read_table(os.path.join(path, f), dtype=str) for f in ("rgb.txt", "depth.txt"))
+    t_rgb = rgb[:, 0].astype(float)
+    j, gap = nearest(t_rgb, dep[:, 0].astype(float))
+    keep, gt_path, poses = gap < TUM_MAX_DT, os.path.join(path, "groundtruth.txt"), None
+    if os.path.exists(gt_path):
+        gt = read_table(gt_path)
+        k, gap = nearest(t_rgb, gt[:, 0])
+        keep &= gap < TUM_MAX_DT
+        poses = np.tile(np.eye(4), (keep.sum(), 1, 1))
+        poses[:, :3, :3] = Rotation.from_quat(gt[k[keep], 4:8]).as_matrix()  # scalar last
+        poses[:, :3, 3] = gt[k[keep], 1:4]
+    name = os.path.basename(os.path.normpath(path))
+    cam = next((c for c in ("freiburg1", "freiburg2", "freiburg3") if c in name), None)
+    return make_scene(path, "tum", CAMERAS.get(cam, {}), [os.path.join(path, f) for f in
+                      rgb[keep, 1]], [os.path.join(path, f) for f in dep[j[keep], 1]],
+                      list(rgb[keep, 0]), poses, distortion=TUM_DISTORTION.get(cam))
+
+def load_scannet(path):
+    """ScanNet as SensReader exports it, directly or under frames/: color/N.jpg, depth/N.png
+    (mm), pose/N.txt (camera-to-world, -inf where unknown), intrinsic/intrinsic_color.txt."""
+    root = os.path.join(path, "frames") if os.path.isdir(os.path.join(path, "frames")) else path
+    stem = lambda p: int(Path(p).stem) if Path(p).stem.isdigit() else -1  # N is not zero-padded
+    files = lambda sub, ext: sorted(glob.glob(f"{root}/{sub}/*.{ext}"), key=stem)
+    colour, depth, pose_files = files("color", "jpg"), files("depth", "png"), files("pose", "txt")
+    poses, cam, intr = None, dict(CAMERAS["scannet"]), f"{root}/intrinsic/intrinsic_color.txt"
+    if pose_files:
+        if len(pose_files) != len(colour):
+            raise InputError(f"{root}/pose: {len(pose_files)} poses for {len(colour)} frames")
+        poses = np.stack([read_table(p).reshape(4, 4) for p in pose_files])
+    if os.path.exists(intr) and colour and depth:  # colour intrinsics scaled to the depth's size
+        (hc, wc), (hd, wd) = (iio.improps(p).shape[:2] for p in (colour[0], depth[0]))
+        Kc, sx, sy = read_table(intr), wd / wc, hd / hc
+        cam.update(H=hd, W=wd, fx=Kc[0, 0] * sx, fy=Kc[1, 1] * sy, cx=(Kc[0, 2] + 0.5) * sx - 0.5,
+                   cy=(Kc[1, 2] + 0.5) * sy - 0.5)
+    return make_scene(path, "scannet", cam, colour, depth, [stem(p) for p in colour], poses,
+                      colour_to_depth=True)
 
 def load_scene(path):
-    """Read a scene folder, telling its layout apart by what it holds, and check its bound."""
+    """Read a scene folder, telling its layout apart by what it holds."""
     if not os.path.isdir(path):
         raise InputError(f"{path}: no such folder")
-    if not os.path.isdir(os.path.join(path, "results")):
-        raise InputError(f"{path}: not a known layout (looked for results/ of the Replica layout)")
-    scene = load_replica(path)
-    first = None if scene.poses is None else scene.poses[0, :3, 3]
-    if first is not None and not ((scene.bound[:, 0] < first) & (first < scene.bound[:, 1])).all():
-        raise InputError(f"{path}: the bound {scene.bound.tolist()} does not contain the first "
-                         f"camera at {first.round(3).tolist()}")
+    has = lambda *names: any(os.path.exists(os.path.join(path, n)) for n in names)
+    if has("results"):
+        return load_replica(path)
+    if has("rgb.txt"):
+        return load_tum(path)
+    if has("color", "frames/color"):
+        return load_scannet(path)
+    raise InputError(f"{path}: not a known layout (looked for results/ of Replica, rgb.txt of "
+                     f"TUM RGB-D, color/ or frames/color/ of ScanNet)")
+
+def prepare_scene(scene, cfg, log=print):
+    """Apply cfg's crop and downscale to the camera, check the first frame and its pose, and
+    estimate a bound when there is none: frame 0's back-projected depth plus a margin."""
+    e, s, (fx, fy, cx, cy) = cfg.crop_edge, cfg.downscale, scene.K
+    c = (s - 1) / 2  # a block's centre, in source pixels
+    scene = dataclasses.replace(scene, crop=e, downscale=s, H=(scene.H - 2 * e) // s,
+                                W=(scene.W - 2 * e) // s,
+                                K=(fx / s, fy / s, (cx - e - c) / s, (cy - e - c) / s))
+    ids = frame_ids(cfg, scene)
+    if not ids:
+        raise InputError(f"{scene.name}: no frames (frames={cfg.frames}, stride={cfg.stride})")
+    _, depth = read_frame(scene, ids[0])
+    if not (depth > 0).any():
+        raise InputError(f"{scene.depth_paths[ids[0]]}: no valid depth in the first frame")
+    T0 = np.eye(4) if scene.poses is None else scene.poses[ids[0]]
+    if not np.isfinite(T0).all():
+        raise InputError(f"{scene.name}: the first frame's ground-truth pose is not finite")
+    if scene.bound is None:
+        v, u = torch.nonzero(depth > 0, as_tuple=True)
+        rays_o, rays_d = pixel_rays(torch.stack([u, v], -1).float(), scene.K,
+                                    torch.tensor(T0, dtype=torch.float32).expand(len(u), 4, 4))
+        pts = torch.cat([rays_o[:1], rays_o + depth[v, u, None] * rays_d]).numpy()
+        bound = np.stack([pts.min(0) - cfg.bound_margin, pts.max(0) + cfg.bound_margin], 1)
+        scene = dataclasses.replace(scene, bound=bound.round(2))
+        log(f"{scene.name}: no bound given; estimated {scene.bound.tolist()} from the first "
+            f"frame's depth + {cfg.bound_margin} m (set 'bound' in scene.json to pin it)")
+    if not ((scene.bound[:, 0] < T0[:3, 3]) & (T0[:3, 3] < scene.bound[:, 1])).all():
+        raise InputError(f"{scene.name}: the bound {scene.bound.tolist()} does not contain the "
+                         f"first camera at {T0[:3, 3].round(3).tolist()}")
     return scene
 
+def undistort(colour, camera):
+    """Colour (H, W, 3) float through OpenCV's lens model, camera = (fx, fy, cx, cy, k1, k2, p1,
+    p2, k3): each output pixel samples (bilinear) where the lens imaged its ray."""
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = camera
+    v, u = np.mgrid[:colour.shape[0], :colour.shape[1]]
+    x, y = (u - cx) / fx, (v - cy) / fy
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([map_coordinates(colour[..., k], [yd * fy + cy, xd * fx + cx], order=1,
+                                     mode="nearest") for k in range(3)], -1)
+
 def read_frame(scene, i):
-    """Colour (H, W, 3) in [0, 1] and depth (H, W) in metres of frame i, as float32 tensors."""
+    """Colour (H, W, 3) in [0, 1] and depth (H, W) in metres of frame i, float32 tensors: colour
+    undistorted or resized to depth's size where the layout says so; both cropped; then s x s
+    blocks averaged (colour) or, depth, the block's middle value where the whole block is valid."""
     try:
         colour, depth = iio.imread(scene.colour_paths[i])[..., :3], iio.imread(scene.depth_paths[i])
     except Exception as e:  # imageio raises many kinds; name the file, not the library
         raise InputError(f"{scene.colour_paths[i]} / {scene.depth_paths[i]}: unreadable ({e})")
-    if colour.shape[:2] != depth.shape or depth.shape != (scene.H, scene.W):
+    if scene.colour_to_depth and colour.shape[:2] != depth.shape:
+        colour = np.asarray(Image.fromarray(colour).resize(depth.shape[::-1], Image.BILINEAR))
+    colour, depth = colour.astype(np.float32) / 255, depth.astype(np.float32) / scene.depth_scale
+    if scene.distortion:
+        colour = undistort(colour, scene.distortion)
+    e, s, (H, W) = scene.crop, scene.downscale, (scene.H, scene.W)
+    if colour.shape[:2] != depth.shape or ((np.array(depth.shape) - 2 * e) // s != (H, W)).any():
         raise InputError(f"{scene.colour_paths[i]}: colour {colour.shape[:2]} and depth "
-                         f"{depth.shape} differ from the camera's {scene.H}x{scene.W}")
-    return (torch.from_numpy(colour.astype(np.float32) / 255),
-            torch.from_numpy(depth.astype(np.float32) / scene.depth_scale))
+                         f"{depth.shape} do not match the camera's {scene.H}x{scene.W}")
+    blocks = lambda a: a[e:e + H * s, e:e + W * s].reshape(H, s, W, s, -1).swapaxes(1, 2)
+    d = blocks(depth).reshape(H, W, -1)  # (H, W, s s)
+    depth = np.where(d.min(-1) > 0, np.sort(d, -1)[..., s * s // 2], 0)
+    return torch.from_numpy(blocks(colour).mean((2, 3))), torch.from_numpy(depth)
 
 
 # %% ---- Evaluation ----
@@ -740,9 +902,12 @@ def read_ply(path):
 
 # %% ---- Command line ----
 def pick_device(name):
+    mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+    ok = {"cuda": torch.cuda.is_available(), "mps": mps, "cpu": True}
     if name == "auto":  # cuda, then mps, then cpu
-        mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
-        name = "cuda" if torch.cuda.is_available() else "mps" if mps else "cpu"
+        name = next(k for k, v in ok.items() if v)
+    if not ok.get(name.split(":")[0]):
+        raise InputError(f"--device {name}: not available here (have {[k for k in ok if ok[k]]})")
     return torch.device(name)
 
 def build_parser():
@@ -750,7 +915,8 @@ def build_parser():
     src = [ln.strip() for ln in inspect.getsource(Config).splitlines()]
     notes = {ln.split(":")[0]: ln.split("# ", 1)[1] for ln in src if " = " in ln and "# " in ln}
     ap = argparse.ArgumentParser(description="DF-SLAM, one file: track and map an RGB-D scene.")
-    ap.add_argument("--scene", required=True, help="scene folder (Replica layout + scene.json)")
+    ap.add_argument("--scene", required=True, help="scene folder: Replica, TUM RGB-D or ScanNet")
+    ap.add_argument("--preset", choices=sorted(PRESETS), help="settings (default: by layout)")
     ap.add_argument("--out", help="output folder (default out/<scene name>)")
     ap.add_argument("--gt-mesh", help="ground-truth mesh (default: the scene's mesh_gt.ply)")
     for f in dataclasses.fields(Config):
@@ -772,9 +938,10 @@ def as_config(values, source="config"):
         raise InputError(f"{source}: basis_dims, basis_resos and freq_bands: one value a level")
     return cfg
 
-def resolve_config(scene, flags):
-    """Config defaults, then the scene's own 'config' (scene.json), then command-line flags."""
-    return as_config({**scene.config, **flags}, f"{scene.name}/scene.json")
+def resolve_config(scene, flags, preset=None):
+    """Config defaults, the preset (by layout), the scene's own 'config' (scene.json), flags."""
+    return as_config({**PRESETS[preset or scene.layout], **scene.config, **flags},
+                     f"{scene.name}/scene.json")
 
 def summary(m, name):
     """The closing table: a row laid out like the paper's Table 1 (plus PSNR, ATE), then cost."""
@@ -788,10 +955,12 @@ def summary(m, name):
 
 def main(argv=None):
     args = vars(build_parser().parse_args(argv))
-    scene_dir, out, gt_mesh = args.pop("scene"), args.pop("out", None), args.pop("gt_mesh", None)
+    scene_dir, out, gt_mesh, preset = (args.pop(k, None) for k in ("scene", "out", "gt_mesh",
+                                                                    "preset"))
     try:
         scene = load_scene(scene_dir)
-        cfg = resolve_config(scene, args)
+        cfg = resolve_config(scene, args, preset)
+        scene = prepare_scene(scene, cfg)
         out = out or os.path.join("out", scene.name)
         os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "config.json"), "w") as f:

@@ -603,3 +603,248 @@ def test_make_tiny_regenerates_the_bundled_scene(tmp_path):
         assert (tmp_path / name).read_bytes() == open(os.path.join(TINY, name), "rb").read(), name
     first = open(os.path.join(TINY, "traj.txt")).read().splitlines()[:2]
     assert (tmp_path / "traj.txt").read_text().splitlines() == first
+
+
+# ---- data layouts: TUM RGB-D, ScanNet, custom data, bad input -----------------------------
+def tiny_frames(n):
+    """The first n frames of data/tiny: colour uint8 (H, W, 3), depth in metres, c2w (4, 4)."""
+    import imageio.v3 as iio
+    scene = dfslam.load_scene(TINY)
+    for i in range(n):
+        depth = iio.imread(scene.depth_paths[i]).astype(np.float64) / scene.depth_scale
+        yield iio.imread(scene.colour_paths[i])[..., :3], depth, scene.poses[i]
+
+
+def tiny_meta(**camera):
+    """data/tiny's scene.json, with its camera keys replaced by `camera` (None: dropped)."""
+    meta = json.load(open(os.path.join(TINY, "scene.json")))
+    meta.update(camera)
+    return {k: v for k, v in meta.items() if v is not None}
+
+
+def write_tum(dst, n, drop=(), jitter=0.004):
+    """data/tiny as a TUM RGB-D sequence: 30 Hz colour, depth stamps jittered by +-jitter s with
+    the frames in `drop` missing, ground truth at the colour stamps + 3 ms, depth x 5000."""
+    import imageio.v3 as iio
+    for sub in ("rgb", "depth"):
+        (dst / sub).mkdir(parents=True)
+    rgb, dep, gt = (["# color images", "# file: 'tiny.bag'", "# timestamp filename"],
+                    ["# depth maps", "# file: 'tiny.bag'", "# timestamp filename"],
+                    ["# ground truth trajectory", "# file: 'tiny.bag'",
+                     "# timestamp tx ty tz qx qy qz qw"])
+    for i, (colour, depth, c2w) in enumerate(tiny_frames(n)):
+        t = 1305031452.0 + i / 30
+        iio.imwrite(dst / "rgb" / f"{t:.6f}.png", colour)
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        if i not in drop:
+            td = t + jitter * (-1) ** i
+            iio.imwrite(dst / "depth" / f"{td:.6f}.png", np.round(depth * 5000).astype(np.uint16))
+            dep.append(f"{td:.6f} depth/{td:.6f}.png")
+        q = Rotation.from_matrix(c2w[:3, :3]).as_quat()  # scalar last
+        gt.append(f"{t + 0.003:.4f} " + " ".join(f"{v:.9f}" for v in [*c2w[:3, 3], *q]))
+    for name, lines in (("rgb.txt", rgb), ("depth.txt", dep), ("groundtruth.txt", gt)):
+        (dst / name).write_text("\n".join(lines) + "\n")
+    (dst / "scene.json").write_text(json.dumps(tiny_meta(depth_scale=5000.0)))
+
+
+def write_scannet(dst, n, bad_pose=None, colour_scale=1):
+    """data/tiny as exported ScanNet frames under frames/: N.jpg colour (colour_scale x the
+    depth's size), depth in mm, pose/N.txt with -inf in frame bad_pose, intrinsic_color.txt."""
+    import imageio.v3 as iio
+    from PIL import Image
+    root = dst / "frames"
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        (root / sub).mkdir(parents=True)
+    meta = tiny_meta()
+    for i, (colour, depth, c2w) in enumerate(tiny_frames(n)):
+        big = Image.fromarray(colour).resize((96 * colour_scale, 72 * colour_scale))
+        iio.imwrite(root / "color" / f"{i}.jpg", np.asarray(big), quality=95)
+        iio.imwrite(root / "depth" / f"{i}.png", np.round(depth * 1000).astype(np.uint16))
+        np.savetxt(root / "pose" / f"{i}.txt", np.full((4, 4), -np.inf) if i == bad_pose else c2w)
+    s = colour_scale  # colour intrinsics of the larger colour image
+    K = np.array([[meta["fx"] * s, 0, (meta["cx"] + 0.5) * s - 0.5, 0],
+                  [0, meta["fy"] * s, (meta["cy"] + 0.5) * s - 0.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    np.savetxt(root / "intrinsic" / "intrinsic_color.txt", K)
+    (dst / "scene.json").write_text(json.dumps({"bound": meta["bound"], "config": meta["config"]}))
+
+
+def copy_tiny(dst, n, meta=None, traj=True):
+    """The first n frames of data/tiny in its own (Replica) layout, scene.json replaced by meta."""
+    import shutil
+    (dst / "results").mkdir(parents=True)
+    for i in range(n):
+        for kind in ("frame", "depth"):
+            shutil.copy(os.path.join(TINY, "results", f"{kind}{i:06d}.png"), dst / "results")
+    if traj:
+        lines = open(os.path.join(TINY, "traj.txt")).read().splitlines()[:n]
+        (dst / "traj.txt").write_text("\n".join(lines) + "\n")
+    (dst / "scene.json").write_text(json.dumps(tiny_meta() if meta is None else meta))
+    return dst
+
+
+def test_tum_reader_associates_jittered_stamps_and_reads_scalar_last_quaternions(tmp_path):
+    write_tum(tmp_path / "rgbd_dataset_freiburg3_tiny", 14, drop=(3, 7, 8, 9, 10, 11))
+    scene = dfslam.load_scene(str(tmp_path / "rgbd_dataset_freiburg3_tiny"))
+    # frame 3's depth is missing, frame 2's is 29 ms away: frame 3 is kept with it; 7-11 are
+    # missing together, so frame 9 has no depth within 0.08 s (6 and 12 are 67 ms from 8 and 10)
+    kept = [0, 1, 2, 3, 4, 5, 6, 7, 8, 10, 11, 12, 13]
+    assert scene.layout == "tum" and len(scene.colour_paths) == len(kept)
+    assert scene.timestamps == [f"{1305031452.0 + i / 30:.6f}" for i in kept]
+    assert os.path.basename(scene.depth_paths[3]) == f"{1305031452.0 + 2 / 30 + 0.004:.6f}.png"
+    src = [c2w for _, _, c2w in tiny_frames(14)]
+    assert np.allclose(scene.poses, np.array(src)[kept], atol=1e-8)
+    assert scene.K == (72.0, 72.0, 47.5, 35.5) and scene.depth_scale == 5000.0
+    colour, depth = dfslam.read_frame(scene, 0)
+    _, d0, _ = next(tiny_frames(1))
+    assert torch.allclose(depth.double(), torch.tensor(d0), atol=1e-4)  # 0.2 mm steps
+
+
+def test_tum_quaternion_is_scalar_last_as_scipy_reads_it(tmp_path):
+    write_tum(tmp_path / "rgbd_dataset_freiburg3_q", 2)
+    q = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_quat()  # (x, y, z, w)
+    gt = "\n".join(f"{1305031452.0 + i / 30:.4f} 1 2 3 " + " ".join(map(str, q)) for i in (0, 1))
+    (tmp_path / "rgbd_dataset_freiburg3_q" / "groundtruth.txt").write_text(gt + "\n")
+    scene = dfslam.load_scene(str(tmp_path / "rgbd_dataset_freiburg3_q"))
+    R = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix()
+    assert np.allclose(scene.poses[0][:3, :3], R) and np.allclose(scene.poses[0][:3, 3], [1, 2, 3])
+
+
+def test_tum_camera_from_the_folder_name_and_undistortion(tmp_path):
+    write_tum(tmp_path / "rgbd_dataset_freiburg1_desk", 1)
+    (tmp_path / "rgbd_dataset_freiburg1_desk" / "scene.json").unlink()
+    scene = dfslam.load_scene(str(tmp_path / "rgbd_dataset_freiburg1_desk"))
+    assert scene.K == (517.3, 516.5, 318.6, 255.3) and scene.depth_scale == 5000.0
+    assert scene.distortion == (517.3, 516.5, 318.6, 255.3, 0.2624, -0.9531, -0.0054, 0.0026,
+                                1.1633)
+    # a ramp image whose value is its own column: undistorted, each pixel holds the column the
+    # lens imaged it at, the Brown-Conrady model written out here
+    H, W = 480, 640
+    ramp = np.broadcast_to(np.arange(W, dtype=np.float64)[None, :, None], (H, W, 3))
+    out = dfslam.undistort(ramp, scene.distortion)
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = scene.distortion
+    for v, u in [(100, 100), (240, 320), (400, 550)]:
+        x, y = (u - cx) / fx, (v - cy) / fy
+        r2 = x * x + y * y
+        xd = x * (1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3) + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        assert abs(out[v, u, 0] - (fx * xd + cx)) < 1e-6
+    assert np.allclose(dfslam.undistort(ramp, (fx, fy, cx, cy, 0, 0, 0, 0, 0)), ramp)
+
+
+def test_scannet_reader_sorts_by_number_resizes_colour_and_keeps_unknown_poses(tmp_path):
+    write_scannet(tmp_path / "scene0000_00", 12, bad_pose=5, colour_scale=2)
+    scene = dfslam.load_scene(str(tmp_path / "scene0000_00"))
+    assert scene.layout == "scannet" and scene.timestamps == list(range(12))  # 10, 11 after 9
+    assert [os.path.basename(p) for p in scene.colour_paths[9:11]] == ["9.jpg", "10.jpg"]
+    assert scene.K == pytest.approx((72.0, 72.0, 47.5, 35.5)) and (scene.H, scene.W) == (72, 96)
+    assert not np.isfinite(scene.poses[5]).any() and np.isfinite(scene.poses[6]).all()
+    colour, depth = dfslam.read_frame(scene, 11)  # 192 x 144 colour resized to 96 x 72
+    c11, d11, _ = list(tiny_frames(12))[11]
+    assert colour.shape == (72, 96, 3) and torch.allclose(depth.double(), torch.tensor(d11),
+                                                          atol=6e-4)
+    assert (colour - torch.tensor(c11 / 255.0)).abs().mean() < 0.03
+
+
+def test_downscale_and_crop_shrink_images_and_intrinsics_together():
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.resolve_config(scene, {"downscale": 2, "crop_edge": 2})
+    small = dfslam.prepare_scene(scene, cfg, log=lambda s: None)
+    assert (small.H, small.W) == (34, 46)
+    colour, depth = dfslam.read_frame(small, 5)
+    big_c, big_d = dfslam.read_frame(scene, 5)
+    assert colour.shape == (34, 46, 3) and depth.shape == (34, 46)
+    torch.testing.assert_close(colour[3, 4], big_c[8:10, 10:12].mean((0, 1)))  # 2 + 2 * (3, 4)
+    assert depth[3, 4] in big_d[8:10, 10:12]  # a measured value, not a blend across an edge
+    # the same world point through both cameras: pixel centres map onto each other
+    (fx, fy, cx, cy), (Fx, Fy, Cx, Cy) = small.K, scene.K
+    u, v = 4, 3
+    x = ((u - cx) / fx, (v - cy) / fy)
+    U, V = 2 + 2 * u + 0.5, 2 + 2 * v + 0.5  # the block's centre in the source image
+    assert np.allclose(x, ((U - Cx) / Fx, (V - Cy) / Fy))
+
+
+def test_tiny_in_tum_and_scannet_layouts_gives_the_same_ate(tmp_path):
+    """data/tiny converted to the two other layouts, run with the same settings (the Replica
+    preset plus scene.json's config; the other presets change iterations and crop)."""
+    n = 20
+    write_tum(tmp_path / "rgbd_dataset_freiburg3_tiny", n)
+    write_scannet(tmp_path / "scene_tiny", n, bad_pose=7)
+    copy_tiny(tmp_path / "replica_tiny", n)
+    ate = {}
+    for name in ("replica_tiny", "rgbd_dataset_freiburg3_tiny", "scene_tiny"):
+        out = tmp_path / "out" / name
+        assert dfslam.main(["--scene", str(tmp_path / name), "--out", str(out), "--preset",
+                            "replica", "--device", "cpu"]) == 0
+        ate[name] = json.load(open(out / "metrics.json"))["ate_rmse_cm"]
+    assert len((tmp_path / "out" / "scene_tiny" / "traj_gt.txt").read_text().splitlines()) == n - 1
+    stamp = (tmp_path / "out" / "rgbd_dataset_freiburg3_tiny" / "traj_est.txt").read_text().split()[0]
+    assert stamp == "1305031452.000000"  # TUM's own timestamps, so evo pairs with groundtruth.txt
+    assert ate["replica_tiny"] < 1.0
+    for name, value in ate.items():
+        assert abs(value - ate["replica_tiny"]) < 0.2, ate
+
+
+def test_no_ground_truth_no_bound_and_a_frame_without_depth(tmp_path, capsys):
+    import imageio.v3 as iio
+    scene = copy_tiny(tmp_path / "custom", 5, meta=tiny_meta(bound=None), traj=False)
+    iio.imwrite(scene / "results" / "depth000002.png", np.zeros((72, 96), np.uint16))
+    assert dfslam.main(["--scene", str(scene), "--out", str(tmp_path / "o"), "--device", "cpu",
+                        "--map-iters-first", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "no bound given; estimated" in out and "no depth" in out
+    metrics = json.load(open(tmp_path / "o" / "metrics.json"))
+    assert "ate_rmse_cm" not in metrics and "psnr_db" in metrics
+    first = np.array((tmp_path / "o" / "traj_est.txt").read_text().split()[:8], float)
+    assert np.allclose(first[1:], [0, 0, 0, 0, 0, 0, 1])  # the identity: the map's origin
+    assert not (tmp_path / "o" / "traj_gt.txt").exists()
+
+
+def bad_scene(tmp_path, kind):
+    """A small tiny copy broken in one way."""
+    import imageio.v3 as iio
+    d = copy_tiny(tmp_path / kind, 3)
+    if kind == "no frames":
+        for p in (d / "results").iterdir():
+            p.unlink()
+    elif kind == "truncated image":
+        data = (d / "results" / "frame000001.png").read_bytes()
+        (d / "results" / "frame000001.png").write_bytes(data[:200])
+    elif kind == "sizes differ":
+        iio.imwrite(d / "results" / "depth000000.png", np.zeros((36, 48), np.uint16))
+    elif kind == "first depth zero":
+        iio.imwrite(d / "results" / "depth000000.png", np.zeros((72, 96), np.uint16))
+    elif kind == "nan pose":
+        lines = (d / "traj.txt").read_text().splitlines()
+        (d / "traj.txt").write_text("\n".join([" ".join(["nan"] * 16)] + lines[1:]) + "\n")
+    elif kind == "short traj":
+        (d / "traj.txt").write_text((d / "traj.txt").read_text().splitlines()[0] + "\n")
+    elif kind == "bound misses camera":
+        (d / "scene.json").write_text(json.dumps(tiny_meta(bound=[[5, 6], [5, 6], [5, 6]])))
+    elif kind == "unknown key":
+        (d / "scene.json").write_text(json.dumps(tiny_meta(focal=72)))
+    elif kind == "unknown config key":
+        (d / "scene.json").write_text(json.dumps(tiny_meta(config={"track_iter": 3})))
+    return d
+
+
+@pytest.mark.parametrize("kind,message", [
+    ("no frames", "0 colour and 0 depth frames"), ("truncated image", "frame000001.png"),
+    ("sizes differ", "do not match the camera"), ("first depth zero", "no valid depth"),
+    ("nan pose", "pose is not finite"), ("short traj", "1 lines of 16 numbers for 3 frames"),
+    ("bound misses camera", "does not contain the first camera"), ("unknown key", "'focal'"),
+    ("unknown config key", "unknown config key(s) ['track_iter']")])
+def test_each_bad_input_exits_2_with_one_line_naming_it(tmp_path, capsys, kind, message):
+    d = bad_scene(tmp_path, kind)
+    assert dfslam.main(["--scene", str(d), "--out", str(tmp_path / "o"), "--device", "cpu",
+                        "--map-iters-first", "2", "--map-iters", "2", "--track-iters", "2"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "o" / "metrics.json").exists()  # nothing passed off as a result
+
+
+def test_unknown_flag_and_unavailable_device_exit_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        dfslam.main(["--scene", TINY, "--no-such-flag", "1"])
+    assert e.value.code == 2
+    if not torch.cuda.is_available():
+        assert dfslam.main(["--scene", TINY, "--device", "cuda"]) == 2
+        assert "not available" in capsys.readouterr().err
