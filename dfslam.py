@@ -103,6 +103,7 @@ class Config:
     # -- run
     seed: int = 0  # same seed, same device: the same trajectory
     device: str = "auto"  # auto = cuda, then mps, then cpu
+    bench_reps: int = 5  # --bench: timed repetitions of each line, after one warm-up
 
 
 # Per-dataset settings: the paper's Sec. 4 (iterations; tr = 6 cm and 2000 / 4000 pixels for all),
@@ -542,23 +543,28 @@ def view_picture(colour, rgb, depth, d_hat, tr):
     k = -(-720 // image.shape[1])
     return image.repeat(k, 0).repeat(k, 1)
 
-def trajectory_picture(est_t, gt_t, size=480):
-    """Top view of the ground-truth (white) and aligned estimated (orange) camera centres."""
-    R, t = align_rigid(est_t, gt_t)
-    ate_cm, est_t = ate(est_t, gt_t)["ate_rmse_cm"], est_t @ R.T + t
-    axes = np.sort(np.argsort(gt_t.std(0))[1:])  # drop the axis the cameras move least along
-    both = np.concatenate([gt_t, est_t])[:, axes]
-    lo, span = both.min(0), max(np.ptp(both, 0).max(), 1e-6)
+def polylines(tracks, title, size=480):
+    """Polylines tracks = [(points (N, 2) in [0, 1]^2, rgb)] on a dark square, title at the top."""
     image = np.full((size, size, 3), 30, np.uint8)
-    for track, colour in ((gt_t, (255, 255, 255)), (est_t, (255, 140, 0))):
-        q = ((track[:, axes] - lo) / span * (size - 60) + 30).astype(int)
+    for pts, colour in tracks:
+        q = (pts * (size - 60) + 30).astype(int)
         for (x0, y0), (x1, y1) in zip(q[:-1], q[1:]):
             rr, cc, val = draw.line_aa(size - 1 - y0, x0, size - 1 - y1, x1)
             image[rr, cc] = val[:, None] * colour + (1 - val[:, None]) * image[rr, cc]
     picture = Image.fromarray(image)
-    ImageDraw.Draw(picture).text((10, 8), f"ATE RMSE {ate_cm:.2f} cm (white: ground truth, "
-                                          f"orange: estimate, aligned)", fill=(255, 255, 255))
+    ImageDraw.Draw(picture).text((10, 8), title, fill=(255, 255, 255))
     return np.asarray(picture)
+
+def trajectory_picture(est_t, gt_t):
+    """Top view of the ground-truth (white) and aligned estimated (orange) camera centres."""
+    R, t = align_rigid(est_t, gt_t)
+    ate_cm, est_t = ate(est_t, gt_t)["ate_rmse_cm"], est_t @ R.T + t
+    axes = np.sort(np.argsort(gt_t.std(0))[1:])  # drop the axis the cameras move least along
+    lo = np.concatenate([gt_t, est_t])[:, axes].min(0)
+    span = max(np.ptp(np.concatenate([gt_t, est_t])[:, axes], 0).max(), 1e-6)
+    return polylines([((gt_t[:, axes] - lo) / span, (255, 255, 255)),
+                      ((est_t[:, axes] - lo) / span, (255, 140, 0))],
+                     f"ATE RMSE {ate_cm:.2f} cm (white: ground truth, orange: estimate, aligned)")
 
 def save_map(path, model, cfg, poses):
     """The map, decoders and poses as a plain dict: torch.load(path, weights_only=True)."""
@@ -619,6 +625,8 @@ CAMERAS = {  # each layout's standard camera: NICE-SLAM's Replica, TUM's freibur
                     depth_scale=1000.0)}
 TUM_DISTORTION = {"freiburg1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),  # OpenCV k1 k2 p1 p2 k3
                   "freiburg2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)}  # (colour only)
+ROOM0_BOUND = [[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]]  # the authors' Replica room0 bound (m)
+ROOM0_EXTENT = 11.8  # its largest side (m)
 TUM_MAX_DT = 0.08  # s: the peers' tolerance when pairing RGB with depth and pose timestamps
 
 @dataclasses.dataclass
@@ -900,6 +908,91 @@ def read_ply(path):
     return v[:, :3], f.astype(np.int64), v[:, col].astype(np.uint8) if len(col) == 3 else None
 
 
+# %% ---- Benchmark (python dfslam.py --bench) ----
+def median_time(fn, reps, device):
+    """Median wall seconds of fn() over reps calls, after one warm-up call."""
+    times = []
+    for _ in range(reps + 1):
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:]))
+
+def bench(cfg, bound, H, W):
+    """Seconds per tracking and mapping iteration at cfg's settings on a synthetic frame (depth
+    1-3 m, random colour; a whole call, optimiser set-up included, over its iterations), their
+    floor (the same field queries, forward and backward, alone), the lookup both ways, and
+    rendering the mapping batch with feature integration and with volume rendering."""
+    dev = pick_device(cfg.device)
+    gen = torch.Generator(dev).manual_seed(cfg.seed)
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    model = SceneModel(cfg, bound).to(dev)
+    K, c2w = (W / 2, W / 2, (W - 1) / 2, (H - 1) / 2), torch.eye(4, device=dev)
+    depth = 1 + 2 * torch.rand(2, H, W, generator=gen, device=dev)
+    colour = torch.rand(2, H, W, 3, generator=gen, device=dev)
+    S = cfg.n_strat + cfg.n_surf
+    lo, hi = (torch.tensor(b, dtype=torch.float32, device=dev) for b in np.array(bound).T)
+    def floor(rays, grids):  # sdf of R S points, colour of R rays, backward into x (and grids)
+        model.requires_grad_(grids)
+        x = (lo + (hi - lo) * torch.rand(rays * S, 3, generator=gen, device=dev)).requires_grad_()
+        f_a = model.app(x).view(rays, S, -1).mean(1)
+        (model.sdf(x).sum() + model.color_decoder(f_a).sum()).backward()
+        model.requires_grad_(True)
+    def lookup(fast, P=cfg.map_pixels * S):  # the finest geometry basis grid, with its gradient
+        B = model.geo.basis[-1]
+        pos = torch.rand(P, 3, generator=gen, device=dev) * (B.shape[-1] - 1)
+        u = (2 * pos / (B.shape[-1] - 1) - 1).view(1, 1, 1, -1, 3)
+        out = trilinear(B, pos) if fast else F.grid_sample(B, u, align_corners=True)
+        out.sum().backward()
+    uv = torch.stack([torch.randint(0, W, (cfg.map_pixels,), generator=gen, device=dev),
+                      torch.randint(0, H, (cfg.map_pixels,), generator=gen, device=dev)], -1)
+    def render(c):  # colour and depth of the mapping batch, no gradient
+        with torch.no_grad():
+            render_pixels(model, c, K, uv, c2w.expand(len(uv), 4, 4), depth[0, uv[:, 1], uv[:, 0]], gen)
+    calls = [  # name, call, iterations a call (a whole tracking / mapping call, as in the run)
+        ("track_iter", lambda: track(model, cfg, K, colour[0], depth[0], c2w, gen), cfg.track_iters),
+        ("track_floor", lambda: floor(cfg.track_pixels, False), 1),
+        ("map_iter", lambda: map_window(model, cfg, K, colour, depth, c2w.repeat(2, 1, 1),
+                                        cfg.map_iters, 1, gen), cfg.map_iters),
+        ("map_floor", lambda: floor(cfg.map_pixels, True), 1),
+        ("lookup_mosaic", lambda: lookup(True), 1), ("lookup_grid_sample_3d", lambda: lookup(False), 1),
+        ("render_feature_integration", lambda: render(cfg), 1),
+        ("render_volume", lambda: render(dataclasses.replace(cfg, volume_rendering=True)), 1)]
+    t = {name: median_time(fn, cfg.bench_reps if k == 1 else 1, dev) / k for name, fn, k in calls}
+    n_params = sum(p.numel() for p in model.parameters())
+    t.update(track_ratio=t["track_iter"] / t["track_floor"], map_ratio=t["map_iter"] / t["map_floor"],
+             lookup_ratio=t["lookup_grid_sample_3d"] / t["lookup_mosaic"],
+             render_ratio=t["render_volume"] / t["render_feature_integration"],
+             n_params=n_params, n_params_2e20=n_params / 2 ** 20, rays_track=cfg.track_pixels,
+             rays_map=cfg.map_pixels, samples=S)
+    if dev.type == "cuda":
+        t["peak_gb"] = torch.cuda.max_memory_allocated() / 1e9
+    return t
+
+def size_curve(cfg, sizes):
+    """Fig. 7: parameters against scene size (cubes of side L metres): the factor grids as built
+    here, and in closed form, with the same channels at room0's finest cells (geometry, colour),
+    a dense feature grid (cubic growth) and three axis-aligned feature planes (quadratic)."""
+    cells = [ROOM0_EXTENT / cfg.scene_reso_g, ROOM0_EXTENT / cfg.scene_reso_a]
+    n = lambda L: [round(L / c) + 1 for c in cells]  # grid nodes per axis
+    return [(L, sum(p.numel() for p in SceneModel(cfg, [[0, L]] * 3).parameters()),
+             sum(cfg.basis_dims) * sum(k ** 3 for k in n(L)),
+             3 * sum(cfg.basis_dims) * sum(k ** 2 for k in n(L))) for L in sizes]
+
+def size_picture(rows):
+    """The size curve on log-log axes: factor grids white, dense grid red, planes blue."""
+    xy = np.log10(np.array(rows, float))  # (sizes, 4)
+    lo, hi = xy[:, 1:].min(), xy[:, 1:].max()
+    scale = lambda x, y: np.stack([(x - x[0]) / (x[-1] - x[0]), (y - lo) / (hi - lo)], -1)
+    title = (f"parameters (log, 10^{lo:.1f} to 10^{hi:.1f}) against scene size (log, "
+             f"{rows[0][0]}-{rows[-1][0]} m): factor grids (white), dense grid (red), planes (blue)")
+    return polylines([(scale(xy[:, 0], xy[:, k]), c) for k, c in
+                      ((1, (255, 255, 255)), (2, (230, 60, 60)), (3, (80, 140, 255)))], title)
+
+
 # %% ---- Command line ----
 def pick_device(name):
     mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
@@ -915,7 +1008,8 @@ def build_parser():
     src = [ln.strip() for ln in inspect.getsource(Config).splitlines()]
     notes = {ln.split(":")[0]: ln.split("# ", 1)[1] for ln in src if " = " in ln and "# " in ln}
     ap = argparse.ArgumentParser(description="DF-SLAM, one file: track and map an RGB-D scene.")
-    ap.add_argument("--scene", required=True, help="scene folder: Replica, TUM RGB-D or ScanNet")
+    ap.add_argument("--scene", help="scene folder: Replica, TUM RGB-D or ScanNet")
+    ap.add_argument("--bench", action="store_true", help="time iterations (no dataset needed)")
     ap.add_argument("--preset", choices=sorted(PRESETS), help="settings (default: by layout)")
     ap.add_argument("--out", help="output folder (default out/<scene name>)")
     ap.add_argument("--gt-mesh", help="ground-truth mesh (default: the scene's mesh_gt.ply)")
@@ -953,11 +1047,45 @@ def summary(m, name):
     return (f"\n  {'scene':<10}" + "".join(f"{k:>15}" for k in cols) + f"\n  {name:<10}"
             + "".join(f"{m[k]:>15.3f}" for k in cols) + f"\n\n  {cost}")
 
+def run_bench(scene_dir, flags, out):
+    """--bench: the paper's Replica room0 settings on synthetic input, then the scene's own
+    (data/tiny by default); prints the table, writes bench.json and size.png (Fig. 7)."""
+    rows = {"room0 (paper)": bench(as_config(flags), ROOM0_BOUND, 680, 1200)}
+    if sys.platform != "win32":  # the process's peak resident memory: KB on Linux, B on macOS
+        import resource
+        rows["room0 (paper)"]["peak_rss_gb"] = resource.getrusage(
+            resource.RUSAGE_SELF).ru_maxrss / (1e9 if sys.platform == "darwin" else 1e6)
+    scene = load_scene(scene_dir or os.path.join(os.path.dirname(__file__), "data", "tiny"))
+    cfg = resolve_config(scene, flags)
+    rows[scene.name] = bench(cfg, ROOM0_BOUND if scene.bound is None else scene.bound, scene.H,
+                             scene.W)
+    curve = size_curve(as_config(flags), (5, 10, 20, 40))
+    os.makedirs(out, exist_ok=True)
+    iio.imwrite(os.path.join(out, "size.png"), size_picture(curve))
+    dev = pick_device(cfg.device)
+    where = (f"{torch.cuda.get_device_name(dev) if dev.type == 'cuda' else dev.type}, torch "
+             f"{torch.__version__}, {torch.get_num_threads()} threads")
+    with open(os.path.join(out, "bench.json"), "w") as f:
+        json.dump({"device": where, "settings": rows, "size_curve_L_factor_dense_planes": curve},
+                  f, indent=1)
+    names = list(rows)
+    print(f"\n  {where}; seconds are medians of {cfg.bench_reps}\n  {'':<28}"
+          + "".join(f"{n:>18}" for n in names))
+    for k in rows[names[0]]:
+        print(f"  {k:<28}" + "".join(f"{rows[n].get(k, float('nan')):>18.4g}" for n in names))
+    print("\n  size curve (L m, factor grids, dense grid, planes): " + "; ".join(
+        f"{L}: {a:,} {b:,} {c:,}" for L, a, b, c in curve) + f"\n  written to {out}/")
+
 def main(argv=None):
-    args = vars(build_parser().parse_args(argv))
-    scene_dir, out, gt_mesh, preset = (args.pop(k, None) for k in ("scene", "out", "gt_mesh",
-                                                                    "preset"))
+    parser = build_parser()
+    args = vars(parser.parse_args(argv))
+    scene_dir, out, gt_mesh, preset, bench_only = (
+        args.pop(k, None) for k in ("scene", "out", "gt_mesh", "preset", "bench"))
+    if not (scene_dir or bench_only):
+        parser.error("--scene is required (or --bench)")
     try:
+        if bench_only:
+            return run_bench(scene_dir, args, out or os.path.join("out", "bench")) or 0
         scene = load_scene(scene_dir)
         cfg = resolve_config(scene, args, preset)
         scene = prepare_scene(scene, cfg)
