@@ -958,13 +958,13 @@ def bench(cfg, bound, H, W):
         ("map_iter", lambda: map_window(model, cfg, K, colour, depth, c2w.repeat(2, 1, 1),
                                         cfg.map_iters, 1, gen), cfg.map_iters),
         ("map_floor", lambda: floor(cfg.map_pixels, True), 1),
-        ("lookup_mosaic", lambda: lookup(True), 1), ("lookup_grid_sample_3d", lambda: lookup(False), 1),
+        ("lookup_stacked_2d", lambda: lookup(True), 1), ("lookup_grid_sample_3d", lambda: lookup(False), 1),
         ("render_feature_integration", lambda: render(cfg), 1),
         ("render_volume", lambda: render(dataclasses.replace(cfg, volume_rendering=True)), 1)]
     t = {name: median_time(fn, cfg.bench_reps if k == 1 else 1, dev) / k for name, fn, k in calls}
     n_params = sum(p.numel() for p in model.parameters())
     t.update(track_ratio=t["track_iter"] / t["track_floor"], map_ratio=t["map_iter"] / t["map_floor"],
-             lookup_ratio=t["lookup_grid_sample_3d"] / t["lookup_mosaic"],
+             lookup_ratio=t["lookup_grid_sample_3d"] / t["lookup_stacked_2d"],
              render_ratio=t["render_volume"] / t["render_feature_integration"],
              n_params=n_params, n_params_2e20=n_params / 2 ** 20, rays_track=cfg.track_pixels,
              rays_map=cfg.map_pixels, samples=S)
@@ -987,8 +987,9 @@ def size_picture(rows):
     xy = np.log10(np.array(rows, float))  # (sizes, 4)
     lo, hi = xy[:, 1:].min(), xy[:, 1:].max()
     scale = lambda x, y: np.stack([(x - x[0]) / (x[-1] - x[0]), (y - lo) / (hi - lo)], -1)
-    title = (f"parameters (log, 10^{lo:.1f} to 10^{hi:.1f}) against scene size (log, "
-             f"{rows[0][0]}-{rows[-1][0]} m): factor grids (white), dense grid (red), planes (blue)")
+    title = (f"parameters (log, 10^{lo:.1f}-10^{hi:.1f}) against scene size (log, {rows[0][0]}-"
+             f"{rows[-1][0]} m)\nwhite: factor grids as built; at room0's finest cells,\n"
+             "red: a dense feature grid, blue: three feature planes")
     return polylines([(scale(xy[:, 0], xy[:, k]), c) for k, c in
                       ((1, (255, 255, 255)), (2, (230, 60, 60)), (3, (80, 140, 255)))], title)
 
