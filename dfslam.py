@@ -6,7 +6,8 @@ SLAM System" (Wei et al.). Equations are numbered (1)-(12) in the order they app
 Included: factor grids (multi-level basis grids tiled over the scene x a coefficient grid, for
 geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and feature-
 integration colour rendering, the four losses, constant-velocity tracking and windowed keyframe
-mapping with joint pose refinement; then meshing, a Replica-layout reader, evaluation, the CLI.
+mapping with joint pose refinement; then meshing, readers for Replica, TUM RGB-D, ScanNet and
+your own folders, evaluation, a benchmark (--bench) and the CLI.
 Left out on purpose: the authors' two processes (they strictly alternate, so one loop is the
 same algorithm), a GUI, custom CUDA, pytorch3d / open3d / trimesh.
 
@@ -113,10 +114,12 @@ PRESETS = {
     "replica": {},  # the defaults above
     "tum": dict(track_iters=15, map_iters=30, n_strat=48, detach_color_weights=False,
                 track_lr_trans=0.005, track_lr_rot=0.005, map_lr_grid=0.005, crop_edge=8,
-                track_weights=(5.0, 0.1, 10.0, 2000.0, 50.0), map_weights=(5.0, 0.1, 5.0, 2000.0, 10.0)),
+                track_weights=(5.0, 0.1, 10.0, 2000.0, 50.0),
+                map_weights=(5.0, 0.1, 5.0, 2000.0, 10.0)),
     "scannet": dict(track_iters=15, map_iters=30, n_strat=48, detach_color_weights=False,
                     track_lr_trans=0.0005, track_lr_rot=0.005, crop_edge=10, mesh_voxel=0.02,
-                    track_weights=(5.0, 0.1, 10.0, 500.0, 50.0), map_weights=(5.0, 0.1, 5.0, 500.0, 10.0)),
+                    track_weights=(5.0, 0.1, 10.0, 500.0, 50.0),
+                    map_weights=(5.0, 0.1, 5.0, 500.0, 10.0)),
 }
 
 
@@ -692,7 +695,7 @@ def load_replica(path):
     traj.txt (a camera-to-world 4x4 a line, optional)."""
     res = os.path.join(path, "results")
     colour = sorted(glob.glob(f"{res}/frame*.jpg") + glob.glob(f"{res}/frame*.png"))
-    depth, traj, poses = sorted(glob.glob(f"{res}/depth*.png")), os.path.join(path, "traj.txt"), None
+    depth, traj, poses = sorted(glob.glob(f"{res}/depth*.png")), f"{path}/traj.txt", None
     if os.path.exists(traj):
         rows = read_table(traj)
         if rows.shape[1] != 16 or len(rows) < len(colour):
@@ -951,19 +954,23 @@ def bench(cfg, bound, H, W):
                       torch.randint(0, H, (cfg.map_pixels,), generator=gen, device=dev)], -1)
     def render(c):  # colour and depth of the mapping batch, no gradient
         with torch.no_grad():
-            render_pixels(model, c, K, uv, c2w.expand(len(uv), 4, 4), depth[0, uv[:, 1], uv[:, 0]], gen)
+            render_pixels(model, c, K, uv, c2w.expand(len(uv), 4, 4), depth[0, uv[:, 1], uv[:, 0]],
+                          gen)
     calls = [  # name, call, iterations a call (a whole tracking / mapping call, as in the run)
-        ("track_iter", lambda: track(model, cfg, K, colour[0], depth[0], c2w, gen), cfg.track_iters),
+        ("track_iter", lambda: track(model, cfg, K, colour[0], depth[0], c2w, gen),
+         cfg.track_iters),
         ("track_floor", lambda: floor(cfg.track_pixels, False), 1),
         ("map_iter", lambda: map_window(model, cfg, K, colour, depth, c2w.repeat(2, 1, 1),
                                         cfg.map_iters, 1, gen), cfg.map_iters),
         ("map_floor", lambda: floor(cfg.map_pixels, True), 1),
-        ("lookup_stacked_2d", lambda: lookup(True), 1), ("lookup_grid_sample_3d", lambda: lookup(False), 1),
+        ("lookup_stacked_2d", lambda: lookup(True), 1),
+        ("lookup_grid_sample_3d", lambda: lookup(False), 1),
         ("render_feature_integration", lambda: render(cfg), 1),
         ("render_volume", lambda: render(dataclasses.replace(cfg, volume_rendering=True)), 1)]
     t = {name: median_time(fn, cfg.bench_reps if k == 1 else 1, dev) / k for name, fn, k in calls}
     n_params = sum(p.numel() for p in model.parameters())
-    t.update(track_ratio=t["track_iter"] / t["track_floor"], map_ratio=t["map_iter"] / t["map_floor"],
+    t.update(track_ratio=t["track_iter"] / t["track_floor"],
+             map_ratio=t["map_iter"] / t["map_floor"],
              lookup_ratio=t["lookup_grid_sample_3d"] / t["lookup_stacked_2d"],
              render_ratio=t["render_volume"] / t["render_feature_integration"],
              n_params=n_params, n_params_2e20=n_params / 2 ** 20, rays_track=cfg.track_pixels,

@@ -848,3 +848,25 @@ def test_unknown_flag_and_unavailable_device_exit_2(capsys):
     if not torch.cuda.is_available():
         assert dfslam.main(["--scene", TINY, "--device", "cuda"]) == 2
         assert "not available" in capsys.readouterr().err
+
+
+# ---- benchmark and the paper's Fig. 7 -------------------------------------------------------
+def test_bench_times_every_line_and_its_ratios():
+    cfg = small_cfg(track_pixels=64, map_pixels=128, track_iters=2, map_iters=2, bench_reps=1,
+                    track_edge=2, device="cpu")
+    t = dfslam.bench(cfg, [[-1, 1], [-1, 1], [0, 2]], 24, 32)
+    for key in ("track_iter", "track_floor", "map_iter", "map_floor", "lookup_stacked_2d",
+                "lookup_grid_sample_3d", "render_feature_integration", "render_volume"):
+        assert t[key] > 0, key
+    assert t["map_ratio"] == t["map_iter"] / t["map_floor"] and t["samples"] == 20
+    assert t["n_params"] == sum(p.numel() for p in dfslam.SceneModel(
+        cfg, [[-1, 1], [-1, 1], [0, 2]]).parameters())
+
+
+def test_fig7_factor_grids_constant_dense_cubic_planes_quadratic():
+    rows = dfslam.size_curve(small_cfg(), (5, 10, 20, 40))
+    assert len({r[1] for r in rows}) == 1  # the factor grids: the same count at every size
+    for (L0, _, dense0, planes0), (L1, _, dense1, planes1) in zip(rows, rows[1:]):
+        assert 7 < dense1 / dense0 < 9 and 3.5 < planes1 / planes0 < 4.5  # x2 side: x8, x4
+    picture = dfslam.size_picture(rows)
+    assert picture.shape == (480, 480, 3) and picture.dtype == np.uint8
