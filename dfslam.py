@@ -184,22 +184,22 @@ def dct_atoms(channels, reso):
     return torch.stack([v / v.norm() for v in vols])[None]
 
 def trilinear(grid, pos):
-    """Trilinear lookup of grid (1, C, D, H, W) at pos (P, 3) = (x, y, z) in cells, clamped to the
-    grid -> (P, C): F.grid_sample(grid, ..., align_corners=True, padding_mode="border") (a test
-    checks it), done as two bilinear lookups in the z-slices stacked into one (D H, W) image,
+    """Trilinear lookup of grid (1, C, D, H, W) at pos (P, 3) = (x, y, z) in cells, inside
+    [0, W-1] x [0, H-1] x [0, D-1] -> (P, C): F.grid_sample(grid, ..., align_corners=True) (a
+    test checks it), done as two bilinear lookups in the z-slices stacked into one (D H, W) image,
     because torch's 2-D sampler is vectorised on CPU and its 3-D one is not. The points are split
     over the CPU threads, which the sampler parallelises."""
     _, C, D, H, W = grid.shape
-    pos = pos.clamp(pos.new_zeros(3), pos.new_tensor([W - 1, H - 1, D - 1]))
-    z0 = pos[:, 2].detach().floor().clamp(max=D - 2)  # the slice below each point (P,)
-    rows = torch.stack([z0, z0 + 1]) * H + pos[:, 1]  # (2, P) in the stacked image
-    xy = torch.stack([pos[:, 0].expand_as(rows) / (W - 1), rows / (D * H - 1)], -1) * 2 - 1
+    x, y, z = pos.unbind(-1)
+    z0 = z.detach().floor().clamp(max=D - 2)  # the slice below each point (P,)
+    rows = torch.stack([z0, z0 + 1]) * H + y  # (2, P) in the stacked image
+    xy = torch.stack([x.expand_as(rows) * (2 / (W - 1)) - 1, rows * (2 / (D * H - 1)) - 1], -1)
     m, P = torch.get_num_threads() if pos.device.type == "cpu" else 1, len(pos)
     xy = F.pad(xy, (0, 0, 0, -P % m)).view(2, m, -1, 2).transpose(0, 1)  # (m, 2, P / m, 2)
     image = grid.view(1, C, D * H, W).expand(m, -1, -1, -1)  # a view: no copy
     v = F.grid_sample(image, xy, align_corners=True)  # (m, C, 2, P / m)
-    v = v.permute(1, 2, 0, 3).reshape(C, 2, -1)[:, :, :P]  # (C, 2, P)
-    return (v[:, 0] + (pos[:, 2] - z0) * (v[:, 1] - v[:, 0])).t()
+    v0, v1 = v.permute(2, 1, 0, 3).reshape(2, C, -1)[:, :, :P].unbind()  # (C, P) each
+    return torch.lerp(v0, v1, z - z0).t()  # (P, C)
 
 def periodic_coords(x, origin, period):
     """The authors' sawtooth map: where in its tile each point (P, 3) lies, in [0, 1)."""
@@ -220,7 +220,8 @@ class FactorGrids(nn.Module):
         cells = lambda grid: x.new_tensor(grid.shape[:1:-1])  # (W, H, D)
         b = torch.cat([trilinear(B, periodic_coords(x, lo, p) * (cells(B) - 1))
                        for B, p in zip(self.basis, self.periods)], -1)  # (P, F); tiles share edges
-        c = trilinear(self.coeff, (x - lo) / (hi - lo) * cells(self.coeff) - 0.5)  # cell centres
+        pos = (x - lo) / (hi - lo) * cells(self.coeff) - 0.5  # align_corners=False: cell centres
+        c = trilinear(self.coeff, pos.clamp(x.new_zeros(3), cells(self.coeff) - 1))  # border
         return b * c
 
 class SceneModel(nn.Module):
@@ -775,6 +776,9 @@ def prepare_scene(scene, cfg, log=print):
                                 W=(scene.W - 2 * e) // s,
                                 K=(fx / s, fy / s, (cx - e - c) / s, (cy - e - c) / s))
     ids = frame_ids(cfg, scene)
+    if 2 * cfg.track_edge >= min(scene.H, scene.W):
+        raise InputError(f"{scene.name}: track_edge {cfg.track_edge} leaves no pixels of the "
+                         f"{scene.W}x{scene.H} frames to track (set --track-edge)")
     if not ids:
         raise InputError(f"{scene.name}: no frames (frames={cfg.frames}, stride={cfg.stride})")
     _, depth = read_frame(scene, ids[0])

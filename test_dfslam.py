@@ -62,10 +62,11 @@ def test_trilinear_matches_hand_lookup():
     g = torch.Generator().manual_seed(1)
     grid = torch.randn(1, 3, 4, 5, 6, generator=g, dtype=torch.float64)
     size = torch.tensor([6, 5, 4], dtype=torch.float64)  # (W, H, D)
-    pos = torch.rand(40, 3, generator=g, dtype=torch.float64) * (size + 2) - 1  # some outside
+    pos = torch.rand(40, 3, generator=g, dtype=torch.float64) * (size - 1)
+    pos[:3] = torch.tensor([[0.0, 0, 0], [5, 4, 3], [5, 0, 3]], dtype=torch.float64)  # corners
     fast = dfslam.trilinear(grid, pos)
     u = 2 * pos / (size - 1) - 1  # the same points in grid_sample's align_corners=True units
-    slow = torch.stack([slow_trilinear(grid, p, True, border=True) for p in u])
+    slow = torch.stack([slow_trilinear(grid, p, True, border=False) for p in u])
     torch.testing.assert_close(fast, slow)
 
 
@@ -118,7 +119,8 @@ def test_feature_is_basis_times_coefficient_and_sdf_is_eq1():
     for p in model.parameters():
         p.data = torch.randn(p.shape, generator=g, dtype=torch.float64)
     field = model.geo
-    x = torch.rand(10, 3, generator=g, dtype=torch.float64) * 2 + torch.tensor([-1, -1, 0.0])
+    x = torch.rand(40, 3, generator=g, dtype=torch.float64) * 2.2 + torch.tensor([-1.1, -1.1, -0.1])
+    x[:2] = torch.tensor([[-1.2, 1.6, 2.1], [1.05, -1.02, -0.05]])  # outside: border padding
     lo, hi = field.bound[:, 0], field.bound[:, 1]
     for k, p in enumerate(x):
         b = torch.cat([slow_trilinear(B, ((p - lo) % P / (P / 2) - 1).clamp(-1, 1), True, False)
@@ -126,7 +128,7 @@ def test_feature_is_basis_times_coefficient_and_sdf_is_eq1():
         c = slow_trilinear(field.coeff, 2 * (p - lo) / (hi - lo) - 1, False, True)
         torch.testing.assert_close(field(x)[k], b * c)  # Hadamard product, 18 channels
     torch.testing.assert_close(model.sdf(x), model.geo_decoder(field(x))[:, 0])  # Eq. (1)
-    assert field(x).shape == (10, 18)
+    assert field(x).shape == (40, 18)
 
 
 def test_parameter_count_is_independent_of_scene_size():
@@ -839,6 +841,11 @@ def test_each_bad_input_exits_2_with_one_line_naming_it(tmp_path, capsys, kind, 
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o" / "metrics.json").exists()  # nothing passed off as a result
+
+
+def test_a_tracking_border_wider_than_the_image_exits_2(capsys):
+    assert dfslam.main(["--scene", TINY, "--track-edge", "36"]) == 2
+    assert "leaves no pixels" in capsys.readouterr().err
 
 
 def test_unknown_flag_and_unavailable_device_exit_2(capsys):
