@@ -1062,6 +1062,7 @@ def summary(m, name):
 def run_bench(scene_dir, flags, out):
     """--bench: the paper's Replica room0 settings on synthetic input, then the scene's own
     (data/tiny by default); prints the table, writes bench.json and size.png (Fig. 7)."""
+    print("bench: the paper's Replica room0 settings, 1200x680 synthetic frames ...", flush=True)
     rows = {"room0 (paper)": bench(as_config(flags), ROOM0_BOUND, 680, 1200)}
     if sys.platform != "win32":  # the process's peak resident memory: KB on Linux, B on macOS
         import resource
@@ -1069,6 +1070,7 @@ def run_bench(scene_dir, flags, out):
             resource.RUSAGE_SELF).ru_maxrss / (1e9 if sys.platform == "darwin" else 1e6)
     scene = load_scene(scene_dir or os.path.join(os.path.dirname(__file__), "data", "tiny"))
     cfg = resolve_config(scene, flags)
+    print(f"bench: {scene.name}'s own settings, {scene.W}x{scene.H} ...", flush=True)
     rows[scene.name] = bench(cfg, ROOM0_BOUND if scene.bound is None else scene.bound, scene.H,
                              scene.W)
     curve = size_curve(as_config(flags), (5, 10, 20, 40))

@@ -746,6 +746,17 @@ def test_scannet_reader_sorts_by_number_resizes_colour_and_keeps_unknown_poses(t
     assert (colour - torch.tensor(c11 / 255.0)).abs().mean() < 0.03
 
 
+def test_scannet_reader_without_a_frames_level(tmp_path):
+    import shutil
+    write_scannet(tmp_path / "s", 3)
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        shutil.move(str(tmp_path / "s" / "frames" / sub), str(tmp_path / "s" / sub))
+    (tmp_path / "s" / "frames").rmdir()
+    scene = dfslam.load_scene(str(tmp_path / "s"))
+    assert scene.layout == "scannet" and len(scene.colour_paths) == 3
+    assert np.allclose(scene.poses[2], list(tiny_frames(3))[2][2], atol=1e-6)
+
+
 def test_downscale_and_crop_shrink_images_and_intrinsics_together():
     scene = dfslam.load_scene(TINY)
     cfg = dfslam.resolve_config(scene, {"downscale": 2, "crop_edge": 2})
