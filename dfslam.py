@@ -219,7 +219,7 @@ class FactorGrids(nn.Module):
         lo, hi = self.bound[:, 0], self.bound[:, 1]
         cells = lambda grid: x.new_tensor(grid.shape[:1:-1])  # (W, H, D)
         b = torch.cat([trilinear(B, periodic_coords(x, lo, p) * (cells(B) - 1))
-                       for B, p in zip(self.basis, self.periods)], -1)  # (P, F); tiles share edges
+                       for B, p in zip(self.basis, self.periods)], -1)  # (P, F)
         pos = (x - lo) / (hi - lo) * cells(self.coeff) - 0.5  # align_corners=False: cell centres
         c = trilinear(self.coeff, pos.clamp(x.new_zeros(3), cells(self.coeff) - 1))  # border
         return b * c
@@ -630,7 +630,6 @@ CAMERAS = {  # each layout's standard camera: NICE-SLAM's Replica, TUM's freibur
 TUM_DISTORTION = {"freiburg1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),  # OpenCV k1 k2 p1 p2 k3
                   "freiburg2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)}  # (colour only)
 ROOM0_BOUND = [[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]]  # the authors' Replica room0 bound (m)
-ROOM0_EXTENT = 11.8  # its largest side (m)
 TUM_MAX_DT = 0.08  # s: the peers' tolerance when pairing RGB with depth and pose timestamps
 
 @dataclasses.dataclass
@@ -987,7 +986,8 @@ def size_curve(cfg, sizes):
     """Fig. 7: parameters against scene size (cubes of side L metres): the factor grids as built
     here, and in closed form, with the same channels at room0's finest cells (geometry, colour),
     a dense feature grid (cubic growth) and three axis-aligned feature planes (quadratic)."""
-    cells = [ROOM0_EXTENT / cfg.scene_reso_g, ROOM0_EXTENT / cfg.scene_reso_a]
+    extent = max(hi - lo for lo, hi in ROOM0_BOUND)  # room0's largest side, 11.8 m
+    cells = [extent / cfg.scene_reso_g, extent / cfg.scene_reso_a]
     n = lambda L: [round(L / c) + 1 for c in cells]  # grid nodes per axis
     return [(L, sum(p.numel() for p in SceneModel(cfg, [[0, L]] * 3).parameters()),
              sum(cfg.basis_dims) * sum(k ** 3 for k in n(L)),
@@ -1083,7 +1083,8 @@ def run_bench(scene_dir, flags, out):
         json.dump({"device": where, "settings": rows, "size_curve_L_factor_dense_planes": curve},
                   f, indent=1)
     names = list(rows)
-    print(f"\n  {where}; seconds are medians of {cfg.bench_reps}\n  {'':<28}"
+    print(f"\n  {where}; seconds: *_iter one whole call after a warm-up over its iterations, "
+          f"the rest medians of {cfg.bench_reps}\n  {'':<28}"
           + "".join(f"{n:>18}" for n in names))
     for k in rows[names[0]]:
         print(f"  {k:<28}" + "".join(f"{rows[n].get(k, float('nan')):>18.4g}" for n in names))
