@@ -683,11 +683,15 @@ def make_scene(path, layout, camera, colour, depth, stamps, poses, **extra):
         raise InputError(f"{meta_path}: needs {list(keys)} for this camera, may have 'bound' and "
                          f"'config', has {sorted(meta)}")
     K = tuple(float(meta[k]) for k in ("fx", "fy", "cx", "cy"))
+    try:
+        bound = np.array(meta["bound"], float).reshape(3, 2) if "bound" in meta else None
+    except (ValueError, TypeError):
+        raise InputError(f"{meta_path}: 'bound' is not [[xmin, xmax], [ymin, ymax], [zmin, zmax]]"
+                         ) from None
     if extra.get("distortion"):
         extra["distortion"] = K + extra["distortion"]
     return Scene(os.path.basename(os.path.normpath(path)), layout, colour, depth, stamps, poses,
-                 int(meta["H"]), int(meta["W"]), K, float(meta["depth_scale"]),
-                 np.array(meta["bound"], float) if "bound" in meta else None,
+                 int(meta["H"]), int(meta["W"]), K, float(meta["depth_scale"]), bound,
                  meta.get("config", {}), mesh if os.path.exists(mesh) else None, **extra)
 
 def load_replica(path):

@@ -832,6 +832,8 @@ def bad_scene(tmp_path, kind):
         (d / "traj.txt").write_text((d / "traj.txt").read_text().splitlines()[0] + "\n")
     elif kind == "bound misses camera":
         (d / "scene.json").write_text(json.dumps(tiny_meta(bound=[[5, 6], [5, 6], [5, 6]])))
+    elif kind == "bad bound":
+        (d / "scene.json").write_text(json.dumps(tiny_meta(bound=[[0, 1], [0, 1]])))
     elif kind == "unknown key":
         (d / "scene.json").write_text(json.dumps(tiny_meta(focal=72)))
     elif kind == "unknown config key":
@@ -844,6 +846,7 @@ def bad_scene(tmp_path, kind):
     ("sizes differ", "do not match the camera"), ("first depth zero", "no valid depth"),
     ("nan pose", "pose is not finite"), ("short traj", "1 lines of 16 numbers for 3 frames"),
     ("bound misses camera", "does not contain the first camera"), ("unknown key", "'focal'"),
+    ("bad bound", "'bound' is not [[xmin, xmax]"),
     ("unknown config key", "unknown config key(s) ['track_iter']")])
 def test_each_bad_input_exits_2_with_one_line_naming_it(tmp_path, capsys, kind, message):
     d = bad_scene(tmp_path, kind)
