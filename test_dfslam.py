@@ -71,10 +71,10 @@ def test_trilinear_matches_hand_lookup():
 
 
 @pytest.mark.parametrize("threads", [1, 2, 3])
-def test_trilinear_mosaic_equals_3d_grid_sample_with_gradients(threads):
-    """The mosaic lookup against the readable one it replaces: values and both gradients."""
+def test_trilinear_stacked_slices_equal_3d_grid_sample_with_gradients(threads):
+    """The stacked-slice lookup against the readable one it replaces: values, both gradients."""
     g = torch.Generator().manual_seed(5)
-    grid = torch.randn(1, 2, 7, 5, 6, generator=g, dtype=torch.float64)  # 7 slices: a padded mosaic
+    grid = torch.randn(1, 2, 7, 5, 6, generator=g, dtype=torch.float64)  # uneven sizes
     size = torch.tensor([6, 5, 7], dtype=torch.float64)
     pos = torch.rand(41, 3, generator=g, dtype=torch.float64) * (size - 1)  # 41: uneven split
     cotangent = torch.randn(41, 2, generator=g, dtype=torch.float64)
