@@ -1,9 +1,16 @@
-"""Tests for dfslam.py: each equation against a slow, obvious computation, the properties the
-paper states, and one end-to-end run on data/tiny.   python -m pytest -q"""
+"""Tests for dfslam.py and the converters in data/: each equation against a slow, obvious
+computation, the properties the paper states, and end-to-end runs on data/tiny.
+
+    python -m pytest -q                  # everything
+    python -m pytest -q -k "not slow"    # without the tests that run SLAM (names with 'slow')
+"""
 import dataclasses
+import importlib.util
 import json
 import math
 import os
+import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -14,6 +21,16 @@ import dfslam
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TINY = os.path.join(HERE, "data", "tiny")
+ROOM0 = [[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]]  # the authors' Replica room0 bound (m)
+
+
+def data_script(name):
+    """Import data/<name>.py (the converters and make_tiny are scripts, not a package)."""
+    sys.path.insert(0, os.path.join(HERE, "data"))  # they import data/scene_layout.py
+    spec = importlib.util.spec_from_file_location(name, os.path.join(HERE, "data", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 # ---- the slow, obvious versions -----------------------------------------------------------
@@ -58,47 +75,47 @@ def small_cfg(**kw):
 
 
 # ---- Sec. 3.1: factor grids -----------------------------------------------------------------
-def test_trilinear_matches_hand_lookup():
+@pytest.mark.parametrize("align_corners", [True, False])
+def test_both_lookups_match_the_hand_written_eight_corner_one(align_corners):
     g = torch.Generator().manual_seed(1)
     grid = torch.randn(1, 3, 4, 5, 6, generator=g, dtype=torch.float64)
-    size = torch.tensor([6, 5, 4], dtype=torch.float64)  # (W, H, D)
-    pos = torch.rand(40, 3, generator=g, dtype=torch.float64) * (size - 1)
-    pos[:3] = torch.tensor([[0.0, 0, 0], [5, 4, 3], [5, 0, 3]], dtype=torch.float64)  # corners
-    fast = dfslam.trilinear(grid, pos)
-    u = 2 * pos / (size - 1) - 1  # the same points in grid_sample's align_corners=True units
-    slow = torch.stack([slow_trilinear(grid, p, True, border=False) for p in u])
-    torch.testing.assert_close(fast, slow)
+    u = torch.rand(40, 3, generator=g, dtype=torch.float64) * 2.4 - 1.2  # some outside: border
+    u[:3] = torch.tensor([[-1.0, -1, -1], [1, 1, 1], [1, -1, 1]], dtype=torch.float64)  # corners
+    slow = torch.stack([slow_trilinear(grid, p, align_corners, border=True) for p in u])
+    torch.testing.assert_close(dfslam.trilinear(grid, u, align_corners), slow)
+    torch.testing.assert_close(dfslam.trilinear_stacked(grid, u, align_corners, 3), slow)
 
 
-@pytest.mark.parametrize("threads", [1, 2, 3])
-def test_trilinear_stacked_slices_equal_3d_grid_sample_with_gradients(threads):
-    """The stacked-slice lookup against the readable one it replaces: values, both gradients."""
+@pytest.mark.parametrize("threads", [1, 3])
+def test_stacked_lookup_equals_3d_grid_sample_with_gradients_on_any_thread_count(threads):
+    """The CPU fast path against the paper's lookup: values and both gradients; and the same
+    bits whatever the thread count, since the points' split is fixed."""
     g = torch.Generator().manual_seed(5)
     grid = torch.randn(1, 2, 7, 5, 6, generator=g, dtype=torch.float64)  # uneven sizes
-    size = torch.tensor([6, 5, 7], dtype=torch.float64)
-    pos = torch.rand(41, 3, generator=g, dtype=torch.float64) * (size - 1)  # 41: uneven split
+    u = torch.rand(41, 3, generator=g, dtype=torch.float64) * 2 - 1  # 41: uneven split
     cotangent = torch.randn(41, 2, generator=g, dtype=torch.float64)
-    results = []
-    before = torch.get_num_threads()
+    results, before = [], torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        for lookup in (dfslam.trilinear, lambda G, p: torch.nn.functional.grid_sample(
-                G, (2 * p / (size - 1) - 1).view(1, 1, 1, -1, 3), align_corners=True,
-                padding_mode="border").view(2, -1).t()):
-            G, p = grid.clone().requires_grad_(), pos.clone().requires_grad_()
-            out = lookup(G, p)
-            out.backward(cotangent)
-            results.append((out, G.grad, p.grad))
+        for lookup in (lambda G, p: dfslam.trilinear_stacked(G, p, True, 4), lambda G, p:
+                       dfslam.trilinear(G, p, True), lambda G, p: dfslam.trilinear_stacked(
+                           G.float(), p.float(), True, 4).double()):
+            G, p = grid.clone().requires_grad_(), u.clone().requires_grad_()
+            lookup(G, p).backward(cotangent)
+            results.append((lookup(G, p).detach(), G.grad, p.grad))
     finally:
         torch.set_num_threads(before)
-    for fast, slow in zip(*results):
+    for fast, slow in zip(*results[:2]):
         torch.testing.assert_close(fast, slow)
+    one_thread = dfslam.trilinear_stacked(grid.float(), u.float(), True, 4)
+    assert torch.equal(results[2][0].float(), one_thread)  # float32: the same bits
 
 
 def test_trilinear_at_grid_nodes_returns_node_values():
     grid = torch.arange(2 * 3 * 4 * 5, dtype=torch.float32).view(1, 2, 3, 4, 5)
-    pos = torch.tensor([[4.0, 1.0, 2.0]])  # node (x=4, y=1, z=2)
-    torch.testing.assert_close(dfslam.trilinear(grid, pos)[0], grid[0, :, 2, 1, 4])
+    u = torch.tensor([[1.0, -1 / 3, 1.0]])  # node (x=4, y=1, z=2) of a 5 x 4 x 3 grid
+    torch.testing.assert_close(dfslam.trilinear(grid, u, True)[0], grid[0, :, 2, 1, 4])
+    torch.testing.assert_close(dfslam.trilinear_stacked(grid, u, True, 2)[0], grid[0, :, 2, 1, 4])
 
 
 def test_periodic_coords_tile_the_scene():
@@ -133,7 +150,7 @@ def test_feature_is_basis_times_coefficient_and_sdf_is_eq1():
 
 def test_parameter_count_is_independent_of_scene_size():
     """The paper's Fig. 7 claim: model size does not grow with the map."""
-    room0 = np.array([[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]])
+    room0 = np.array(ROOM0)
     cfg = dfslam.Config(geo_hidden=0)  # the authors' linear geometry decoder
     count = lambda b: sum(p.numel() for p in dfslam.SceneModel(cfg, b).parameters())
     assert count(room0) == 10_627_846  # the authors' code at their room0 bound
@@ -142,13 +159,17 @@ def test_parameter_count_is_independent_of_scene_size():
 
 def test_parameter_count_matches_the_papers_table5_and_fig7():
     """Table 5's "10.15 MB" is the parameter count / 2^20 at ESLAM's room0 bound; Fig. 7: the
-    count does not grow with the scene (cubes of 5, 10, 20 and 40 m)."""
+    count does not grow with the scene (cubes of 5, 10, 20 and 40 m, the README's table), while
+    a dense grid of the same channels at room0's finest cells would grow with its volume."""
     cfg = dfslam.Config(geo_hidden=0)
     count = lambda b: sum(p.numel() for p in dfslam.SceneModel(cfg, b).parameters())
     eslam_room0 = [[-1.9, 7.9], [-2.2, 4.5], [-2.5, 2.3]]
     assert count(eslam_room0) == 10_646_962 and round(10_646_962 / 2 ** 20, 2) == 10.15
     cubes = [count([[0, m]] * 3) for m in (5, 10, 20, 40)]
-    assert len(set(cubes)) == 1
+    assert cubes == [10_645_242] * 4
+    paper = dfslam.Config()  # the paper's hidden-layer geometry decoder: 1,263 more
+    assert sum(p.numel() for p in dfslam.SceneModel(paper, [[0, 5]] * 3).parameters()) == \
+        10_645_242 + 1_263
 
 
 # ---- the paper's ablations (Tables 6-8) as Config switches ----------------------------------
@@ -224,11 +245,12 @@ def plane_rays(D, n_samples=64, tr=0.06):
     return z, (D[:, None] - z) / tr
 
 
-def test_weights_on_a_plane_are_nonnegative_at_most_one_and_peak_at_the_surface():
+def test_weights_on_a_plane_are_nonnegative_sum_to_one_and_peak_at_the_surface():
     D = torch.tensor([0.5, 1.0, 2.5])
     z, sdf = plane_rays(D)
     w = dfslam.sdf_to_weights(sdf, 10.0)
     assert (w >= 0).all() and (w.sum(-1) <= 1 + 1e-6).all()
+    assert (w.sum(-1) > 0.99).all()  # an opaque plane: all the light ends on it
     step = z[:, 1] - z[:, 0]
     peak = z[torch.arange(3), w.argmax(-1)]
     assert ((peak - D).abs() <= 2 * step).all()  # the peak is at the surface's samples
@@ -262,8 +284,8 @@ def test_fitted_plane_surface_within_1mm():
     for _ in range(150):
         uv = torch.randint(0, 64, (300, 2), generator=g)
         loss, _ = dfslam.frame_loss(model, cfg, K, uv, torch.eye(4).expand(300, 4, 4),
-                                    torch.full((300, 3), 0.5), depth_of(uv.float()),
-                                    cfg.map_weights, float("inf"), g)
+                                    torch.full((300, 3), 0.5), depth_of(uv.float()), g,
+                                    weights=cfg.map_weights, outlier=float("inf"))
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -297,7 +319,7 @@ def test_sample_masks_partition_the_samples():
     tr = 0.06
     D = torch.tensor([1.0])
     z = torch.tensor([[0.5, 0.93, 0.95, 0.97, 0.99, 1.0, 1.02, 1.03, 1.05, 1.07, 2.0]])
-    front, center, tail = dfslam.sample_masks(z, D, tr=tr, center_band=0.4)
+    front, center, tail = dfslam.sample_masks(z, D, tr=tr, centre_band=0.4)
     back = z > D + tr
     assert front.tolist()[0] == [True, True, False, False, False, False, False, False, False, False,
                                  False]
@@ -318,7 +340,8 @@ def test_loss_terms_match_per_ray_loops():
     rgb, C = torch.rand(R, 3, generator=g), torch.rand(R, 3, generator=g)
     depth = D + 0.01 * torch.randn(R, generator=g)
     valid = torch.tensor([True, True, False, True, True])
-    terms = dfslam.loss_terms(rgb, depth, sdf, z, C, D, valid, tr=tr, center_band=0.4)
+    seen = torch.tensor([True, True, True, False, True])  # the colour term's rays
+    terms = dfslam.loss_terms(rgb, depth, sdf, z, C, D, seen, valid, tr=tr, centre_band=0.4)
     per_ray = {"fs": [], "center": [], "tail": []}
     for r in range(R):
         if not valid[r]:
@@ -336,13 +359,14 @@ def test_loss_terms_match_per_ray_loops():
         for key, vals in zip(per_ray, (fs, ce, ta)):
             if vals:
                 per_ray[key].append(sum(vals) / len(vals))
-    expect = [((C - rgb) ** 2).mean().item(),
+    expect = [((C - rgb)[seen] ** 2).mean().item(),
               ((D - depth)[valid] ** 2).mean().item(),
               *(sum(v) / len(v) if v else 0.0 for v in per_ray.values())]
     assert np.allclose([t.item() for t in terms], expect, rtol=1e-5, atol=1e-9)
-    weights = (5.0, 0.1, 5.0, 2000.0, 10.0)
+    weights = dfslam.Losses(colour=5.0, depth=0.1, free_space=5.0, sdf_centre=2000.0, sdf_tail=10.0)
     assert math.isclose(dfslam.total_loss(terms, weights).item(),  # Eq. (11)
                         sum(w * e for w, e in zip(weights, expect)), rel_tol=1e-5)
+    assert terms._fields == ("colour", "depth", "free_space", "sdf_centre", "sdf_tail")
 
 
 def test_sample_z_covers_the_ray_and_the_surface():
@@ -357,9 +381,11 @@ def test_sample_z_covers_the_ray_and_the_surface():
 
 # ---- poses: Eq. (12) and the parameterisation -----------------------------------------------
 def rodrigues(xi):
+    """The closed form of exp(xi) for se(3), with its own skew matrix (not the code's hat)."""
     rho, phi = xi[:3], xi[3:]
     th = phi.norm()
-    Kx = dfslam.hat(torch.cat([torch.zeros(3, dtype=xi.dtype), phi / th]))[:3, :3]
+    a, b, c = (phi / th).tolist()
+    Kx = torch.tensor([[0, -c, b], [c, 0, -a], [-b, a, 0]], dtype=xi.dtype)
     R = torch.eye(3, dtype=xi.dtype) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
     V = (torch.eye(3, dtype=xi.dtype) + (1 - math.cos(th)) / th * Kx
          + (th - math.sin(th)) / th * Kx @ Kx)
@@ -419,6 +445,41 @@ def test_pixel_rays_put_samples_at_sensor_depth():
 
 
 # ---- mapping window and evaluation ----------------------------------------------------------
+def yawed(yaw_deg, t):
+    """A camera-to-world pose turned by yaw_deg about the camera's y axis (its rotation is not
+    symmetric, so R and R^T differ), centred at t."""
+    T = torch.eye(4)
+    T[:3, :3] = torch.tensor(Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix()).float()
+    T[:3, 3] = torch.tensor(t)
+    return T
+
+
+def test_covisibility_against_projecting_each_point_through_the_inverse_pose():
+    K, H, W, margin = (50.0, 50.0, 31.5, 23.5), 48, 64, 2
+    pts = torch.rand(300, 3, generator=torch.Generator().manual_seed(11)) * 4 - 2
+    poses = torch.stack([yawed(a, t) for a, t in ((30, [0, 0, -3]), (-50, [1, 0.2, -2]),
+                                                  (75, [-2, 0, 0]), (10, [0.5, 0, -4]))])
+    slow = []
+    for T in poses:
+        inside = 0
+        for p in pts:
+            x, y, z = (torch.linalg.inv(T) @ torch.cat([p, torch.ones(1)]))[:3].tolist()
+            u, v = K[0] * x / z + K[2], K[1] * y / z + K[3]
+            inside += z > 0 and margin < u < W - 1 - margin and margin < v < H - 1 - margin
+        slow.append(inside / len(pts))
+    fast = dfslam.covisibility(pts, poses, K, H, W, margin)
+    torch.testing.assert_close(fast, torch.tensor(slow))
+    assert 0 < fast.min() and fast.max() < 1 and len(set(fast.tolist())) == 4  # a real test
+
+
+def test_window_takes_the_best_overlapping_keyframes_and_never_one_that_sees_nothing():
+    overlap = torch.tensor([0.5, 0.0, 0.9, 0.0, 0.7])  # the last (index 4) is always taken
+    assert dfslam.select_window(overlap, 4) == [0, 2, 4]  # the 2 best of 0-3, then the last
+    assert dfslam.select_window(overlap, 5) == [0, 2, 4]  # a third would see nothing: left out
+    assert dfslam.select_window(overlap, 2) == [4]
+    assert dfslam.select_window(torch.tensor([0.3, 0.3, 0.3, 0.1]), 4) == [0, 1, 3]  # ties: oldest
+
+
 def test_window_ranks_keyframes_by_overlap():
     K, H, W = (50.0, 50.0, 31.5, 23.5), 48, 64
     pts = torch.rand(200, 3, generator=torch.Generator().manual_seed(10))
@@ -453,13 +514,13 @@ def test_ate_is_zero_after_a_rigid_motion_and_measures_noise():
 def tiny_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("tiny"))
     scene = dfslam.load_scene(TINY)
-    cfg = dfslam.resolve_config(scene, {"device": "cpu"})
+    cfg = dfslam.as_config({**scene.config, "device": "cpu"})
     metrics, model, est = dfslam.run(cfg, scene, out, log=lambda s: None)
     metrics.update(dfslam.reconstruct(cfg, scene, dfslam.frame_ids(cfg, scene), model, est, out))
     return scene, cfg, metrics, model, est, out
 
 
-def test_end_to_end_tiny_tracks_under_1cm(tiny_run):
+def test_slow_end_to_end_tiny_tracks_under_1cm(tiny_run):
     scene, cfg, metrics, model, est, out = tiny_run
     assert metrics["n_frames"] == 40 and est.shape == (40, 4, 4)
     assert metrics["ate_rmse_cm"] < 1.0
@@ -499,7 +560,7 @@ def test_mesh_of_an_analytic_sphere_is_within_half_a_voxel():
     assert rgb.dtype == np.uint8 and rgb.shape == verts.shape
 
 
-def test_ply_write_read_round_trip_and_ascii(tmp_path):
+def test_ply_write_read_round_trip_and_other_binary_layouts(tmp_path):
     rng = np.random.default_rng(0)
     verts = rng.normal(size=(50, 3)).astype(np.float32)
     faces = rng.integers(0, 50, size=(80, 3))
@@ -507,25 +568,53 @@ def test_ply_write_read_round_trip_and_ascii(tmp_path):
     dfslam.write_ply(tmp_path / "m.ply", verts, faces, colours)
     v, f, c = dfslam.read_ply(tmp_path / "m.ply")
     assert (v == verts).all() and (f == faces).all() and (c == colours).all()
-    (tmp_path / "a.ply").write_text(
-        "ply\nformat ascii 1.0\ncomment by hand\nelement vertex 3\nproperty float x\n"
-        "property float y\nproperty float z\nelement face 1\n"
-        "property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0.5\n0 2 0\n3 0 1 2\n")
-    v, f, c = dfslam.read_ply(tmp_path / "a.ply")
-    assert np.allclose(v, [[0, 0, 0], [1, 0, 0.5], [0, 2, 0]]) and f.tolist() == [[0, 1, 2]]
-    assert c is None
+    # another writer's layout: double positions, float normals, uchar rgba, uint indices
+    vd = np.zeros(3, [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("nx", "<f4"), ("ny", "<f4"),
+                      ("nz", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")])
+    vd["x"], vd["y"], vd["red"] = [0, 1, 0], [0, 0, 2], [10, 20, 30]
+    fd = np.zeros(1, [("n", "u1"), ("i", "<u4", 3)])
+    fd["n"], fd["i"] = 3, [0, 1, 2]
+    props = "".join(f"property {t} {n}\n" for t, n in [("double", "x"), ("double", "y"), (
+        "double", "z"), *(("float", a) for a in ("nx", "ny", "nz")), *(("uchar", a) for a in (
+            "red", "green", "blue", "alpha"))])
+    (tmp_path / "o.ply").write_bytes((
+        f"ply\nformat binary_little_endian 1.0\ncomment other\nelement vertex 3\n{props}"
+        "element face 1\nproperty list uchar uint vertex_indices\nend_header\n").encode()
+        + vd.tobytes() + fd.tobytes())
+    v, f, c = dfslam.read_ply(tmp_path / "o.ply")
+    assert np.allclose(v, [[0, 0, 0], [1, 0, 0], [0, 2, 0]]) and f.tolist() == [[0, 1, 2]]
+    assert c[:, 0].tolist() == [10, 20, 30]
+    (tmp_path / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    with pytest.raises(dfslam.InputError, match="not a binary little-endian PLY"):
+        dfslam.read_ply(tmp_path / "a.ply")
 
 
 def test_mesh_metrics_against_itself_and_a_shifted_copy():
     verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
     faces = np.array([[0, 1, 2], [0, 2, 3]])
-    same = dfslam.mesh_metrics((verts, faces), (verts, faces), 100_000, 0)
+    same = dfslam.mesh_metrics((verts, faces), (verts, faces), 100_000, 0, 0.05)
     assert same == {"acc_cm": 0.0, "comp_cm": 0.0, "comp_ratio_pct": 100.0}
-    shifted = dfslam.mesh_metrics((verts + [0, 0, 0.01], faces), (verts, faces), 100_000, 0)
+    shifted = dfslam.mesh_metrics((verts + [0, 0, 0.01], faces), (verts, faces), 100_000, 0, 0.05)
     assert abs(shifted["acc_cm"] - 1) < 0.1 and abs(shifted["comp_cm"] - 1) < 0.1
     assert shifted["comp_ratio_pct"] == 100.0
-    far = dfslam.mesh_metrics((verts + [0, 0, 0.1], faces), (verts, faces), 10_000, 0)
+    strict = dfslam.mesh_metrics((verts + [0, 0, 0.01], faces), (verts, faces), 1000, 0, 0.005)
+    assert strict["comp_ratio_pct"] == 0.0  # 1 cm is outside a 5 mm threshold
+    far = dfslam.mesh_metrics((verts + [0, 0, 0.1], faces), (verts, faces), 10_000, 0, 0.05)
     assert far["comp_ratio_pct"] == 0.0 and abs(far["acc_cm"] - 10) < 0.1
+    assert dfslam.Config().comp_threshold == 0.05  # the field's protocol: 5 cm
+
+
+def test_culling_through_a_turned_camera():
+    """A camera yawed 40 degrees: a triangle it sees is kept, one the unturned camera would see
+    is dropped (R and R^T differ, so the projection must use the right one)."""
+    K, depth = (50.0, 50.0, 31.5, 23.5), np.full((48, 64), 9.0)
+    c2w = yawed(40, [0, 0, 0]).double().numpy()
+    tri = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]])
+    ahead = c2w[:3, :3] @ [0, 0, 2.0]  # 2 m along the turned optical axis
+    mirror = c2w[:3, :3].T @ [0, 0, 2.0]  # where R^T would put it: 80 degrees off, outside
+    verts = np.concatenate([tri + ahead, tri + mirror])
+    used, kept = dfslam.cull_unseen(verts, np.arange(6).reshape(2, 3), [(c2w, depth)], K, tr=0.06)
+    assert np.allclose(verts[used][kept].reshape(-1, 3), tri + ahead)
 
 
 def test_culling_keeps_what_a_camera_saw_and_drops_the_rest():
@@ -541,7 +630,7 @@ def test_culling_keeps_what_a_camera_saw_and_drops_the_rest():
     assert np.allclose(verts[used][kept].reshape(-1, 3)[:, 2].reshape(2, 3)[:, 0], [1.5, 2.03])
 
 
-def test_end_to_end_tiny_reconstruction(tiny_run):
+def test_slow_end_to_end_tiny_reconstruction(tiny_run):
     scene, cfg, metrics, model, est, out = tiny_run
     assert metrics["acc_cm"] < 2 and metrics["comp_cm"] < 2 and metrics["comp_ratio_pct"] > 95
     assert metrics["depth_l1_cm"] < 2 and metrics["psnr_db"] > 25
@@ -556,7 +645,7 @@ def test_end_to_end_tiny_reconstruction(tiny_run):
         torch.testing.assert_close(loaded.sdf(x), model.cpu().sdf(x))
 
 
-def test_tracking_recovers_a_perturbed_pose(tiny_run):
+def test_slow_tracking_recovers_a_perturbed_pose(tiny_run):
     scene, cfg, _, model, _, _ = tiny_run
     i = 20
     colour, depth = dfslam.read_frame(scene, i)
@@ -565,13 +654,15 @@ def test_tracking_recovers_a_perturbed_pose(tiny_run):
     start = gt @ dfslam.se3_exp(xi)
     assert (start - gt)[:3, 3].norm() >= 0.02
     cfg = dataclasses.replace(cfg, track_iters=120)
-    T, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, torch.Generator().manual_seed(0))
+    T, loss = dfslam.track(model, cfg, scene.K, colour, depth, start,
+                           torch.Generator().manual_seed(0))
+    assert isinstance(loss, float)
     assert (T - gt)[:3, 3].norm() < 3e-3
     angle = math.acos(min(1.0, ((T[:3, :3].T @ gt[:3, :3]).trace().item() - 1) / 2))
     assert math.degrees(angle) < 0.3
 
 
-def test_command_line_is_deterministic_and_writes_outputs(tmp_path):
+def test_slow_command_line_is_deterministic_and_writes_outputs(tmp_path):
     args = ["--scene", TINY, "--frames", "5", "--map-iters-first", "20", "--device", "cpu"]
     assert dfslam.main(args + ["--out", str(tmp_path / "a")]) == 0
     assert dfslam.main(args + ["--out", str(tmp_path / "b")]) == 0
@@ -586,20 +677,22 @@ def test_command_line_is_deterministic_and_writes_outputs(tmp_path):
 
 
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
-    assert dfslam.main(["--scene", str(tmp_path / "missing")]) == 2
-    assert "no such folder" in capsys.readouterr().err
-    assert dfslam.main(["--scene", str(tmp_path)]) == 2
-    assert "not a known layout" in capsys.readouterr().err
-    assert dfslam.main(["--scene", TINY, "--basis-dims", "18"]) == 2  # resos, bands not given
-    assert "one value a level" in capsys.readouterr().err
+    for args, message in (([str(tmp_path / "missing")], "no such folder"),
+                          ([str(tmp_path)], "no results/ folder"),
+                          ([TINY, "--basis-dims", "18"], "one value a level"),  # resos, bands
+                          ([TINY, "--track-weights", "1", "2", "3", "4", "5", "6"], "")):
+        if message:
+            assert dfslam.main(["--scene", *args]) == 2
+            err = capsys.readouterr().err
+            assert message in err and len(err.strip().splitlines()) == 1, err
+        else:  # five loss weights or none: argparse says so and exits 2
+            with pytest.raises(SystemExit) as e:
+                dfslam.main(["--scene", *args])
+            assert e.value.code == 2
 
 
 def test_make_tiny_regenerates_the_bundled_scene(tmp_path):
-    import importlib.util
-    path = os.path.join(HERE, "data", "make_tiny.py")
-    spec = importlib.util.spec_from_file_location("make_tiny", path)
-    make_tiny = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(make_tiny)
+    make_tiny = data_script("make_tiny")
     make_tiny.main(["--out", str(tmp_path), "--frames", "2"])  # the same first two frames
     for name in ("results/frame000001.png", "results/depth000001.png", "mesh_gt.ply", "scene.json"):
         assert (tmp_path / name).read_bytes() == open(os.path.join(TINY, name), "rb").read(), name
@@ -607,72 +700,265 @@ def test_make_tiny_regenerates_the_bundled_scene(tmp_path):
     assert (tmp_path / "traj.txt").read_text().splitlines() == first
 
 
-# ---- data layouts: TUM RGB-D, ScanNet, custom data, bad input -----------------------------
-def tiny_frames(n):
-    """The first n frames of data/tiny: colour uint8 (H, W, 3), depth in metres, c2w (4, 4)."""
-    import imageio.v3 as iio
+# ---- long sequences: poses stay on SE(3); compact keyframes; pixel draws ------------------------
+def pose_step(T, rng):
+    """One frame's pose update as the loop makes it: T exp(xi) for a small random xi, in float32."""
+    xi = torch.tensor(rng.normal(size=6) * [0.01, 0.01, 0.01, 0.01, 0.01, 0.01], dtype=torch.float32)
+    return T @ dfslam.se3_exp(xi)
+
+
+def test_a_3000_frame_chain_of_pose_updates_stays_orthonormal():
+    """Eq. (12) and an increment per frame, 3000 times in float32: without re-projection onto
+    SO(3) the rotation's error compounds (the same chain without it drifts far past 1e-6)."""
+    rng = np.random.default_rng(0)
+    start = [torch.eye(4), pose_step(torch.eye(4), rng)]
+    for project in (True, False):
+        poses = list(start)
+        for _ in range(3000):
+            T = dfslam.const_velocity(poses[-1], poses[-2]) if project else \
+                poses[-1] @ torch.linalg.inv(poses[-2]) @ poses[-1]
+            T = pose_step(T, rng)
+            poses.append(dfslam.orthonormalize(T) if project else T)
+        R = poses[-1][:3, :3].double()
+        err = (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max().item()
+        assert (err < 1e-6) if project else (err > 1e-4), (project, err)
+
+
+def test_track_and_map_window_return_poses_on_se3(tiny_model):
+    scene, cfg, model = tiny_model
+    colour, depth = dfslam.read_frame(scene, 4)
+    bent = torch.tensor(scene.poses[4], dtype=torch.float32)
+    bent[:3, :3] *= 1.01  # scaled by 1 %: not a rotation
+    g = torch.Generator().manual_seed(0)
+    cfg = dataclasses.replace(cfg, track_iters=2, map_iters=2)
+    T, _ = dfslam.track(model, cfg, scene.K, colour, depth, bent, g)
+    frames = [dfslam.make_keyframe(colour, depth, bent, scene.depth_scale) for _ in range(2)]
+    poses, _ = dfslam.map_window(model, cfg, scene.K, frames, 2, 1, g)
+    for R in (T[:3, :3], *poses[:, :3, :3]):
+        assert (R.T @ R - torch.eye(3)).abs().max() < 1e-6 and abs(torch.det(R) - 1) < 1e-6
+
+
+def test_keyframes_take_five_bytes_a_pixel_and_round_trip_exactly():
     scene = dfslam.load_scene(TINY)
-    for i in range(n):
-        depth = iio.imread(scene.depth_paths[i]).astype(np.float64) / scene.depth_scale
-        yield iio.imread(scene.colour_paths[i])[..., :3], depth, scene.poses[i]
+    colour, depth = dfslam.read_frame(scene, 3)
+    depth[0, :5] = 0  # some pixels without depth
+    kf = dfslam.make_keyframe(colour, depth, torch.eye(4), scene.depth_scale)
+    assert kf.colour.dtype == torch.uint8 and kf.depth.dtype == torch.int16
+    assert kf.colour.nbytes + kf.depth.nbytes == 5 * scene.H * scene.W
+    back = (kf.depth.int() & 0xFFFF).float() / scene.depth_scale  # as map_window decodes it
+    assert torch.equal(back, depth) and torch.equal(kf.colour.float() / 255, colour)
+    assert kf.valid_frac == (depth > 0).float().mean().item()
+    far = torch.full((2, 2), 65535 / scene.depth_scale)  # the largest depth a png holds
+    assert ((dfslam.make_keyframe(torch.zeros(2, 2, 3), far, torch.eye(4), scene.depth_scale)
+             .depth.int() & 0xFFFF) == 65535).all()
 
 
-def tiny_meta(**camera):
-    """data/tiny's scene.json, with its camera keys replaced by `camera` (None: dropped)."""
-    meta = json.load(open(os.path.join(TINY, "scene.json")))
-    meta.update(camera)
-    return {k: v for k, v in meta.items() if v is not None}
+def test_pixel_draws_are_uniform_over_valid_pixels_off_the_border():
+    g = torch.Generator().manual_seed(3)
+    valid = torch.zeros(2, 30, 40, dtype=torch.bool)
+    valid[0, 5:9, 10:20] = True  # 40 valid pixels
+    valid[1] = torch.rand(30, 40, generator=g) < 0.5
+    frac = min(valid[0].float().mean().item(), valid[1].float().mean().item())
+    uv = dfslam.sample_pixels(valid, 4000, frac, g, edge=3)  # (2, 4000, 2)
+    assert uv.shape == (2, 4000, 2)
+    for b in range(2):
+        u, v = uv[b].unbind(-1)
+        assert valid[b, v, u].all()  # only valid pixels
+        assert (u >= 3).all() and (u < 37).all() and (v >= 3).all() and (v < 27).all()
+    counts = torch.bincount(uv[0, :, 1] * 40 + uv[0, :, 0], minlength=1200)[valid[0].flatten()]
+    assert counts.min() > 50 and counts.max() < 160  # 100 each expected: uniform
 
 
-def write_tum(dst, n, drop=(), jitter=0.004):
-    """data/tiny as a TUM RGB-D sequence: 30 Hz colour, depth stamps jittered by +-jitter s with
-    the frames in `drop` missing, ground truth at the colour stamps + 3 ms, depth x 5000."""
-    import imageio.v3 as iio
-    for sub in ("rgb", "depth"):
-        (dst / sub).mkdir(parents=True)
-    rgb, dep, gt = (["# color images", "# file: 'tiny.bag'", "# timestamp filename"],
-                    ["# depth maps", "# file: 'tiny.bag'", "# timestamp filename"],
-                    ["# ground truth trajectory", "# file: 'tiny.bag'",
-                     "# timestamp tx ty tz qx qy qz qw"])
-    for i, (colour, depth, c2w) in enumerate(tiny_frames(n)):
-        t = 1305031452.0 + i / 30
-        iio.imwrite(dst / "rgb" / f"{t:.6f}.png", colour)
-        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
-        if i not in drop:
-            td = t + jitter * (-1) ** i
-            iio.imwrite(dst / "depth" / f"{td:.6f}.png", np.round(depth * 5000).astype(np.uint16))
-            dep.append(f"{td:.6f} depth/{td:.6f}.png")
-        q = Rotation.from_matrix(c2w[:3, :3]).as_quat()  # scalar last
-        gt.append(f"{t + 0.003:.4f} " + " ".join(f"{v:.9f}" for v in [*c2w[:3, 3], *q]))
-    for name, lines in (("rgb.txt", rgb), ("depth.txt", dep), ("groundtruth.txt", gt)):
-        (dst / name).write_text("\n".join(lines) + "\n")
-    (dst / "scene.json").write_text(json.dumps(tiny_meta(depth_scale=5000.0)))
+def test_shared_grids_are_looked_up_once_a_sample(monkeypatch):
+    model = dfslam.SceneModel(small_cfg(shared_grids=True), [[-1, 1]] * 3)
+    calls = []
+    model.geo.register_forward_hook(lambda *args: calls.append(1))
+    dfslam.render_rays(model, *ray_batch(torch.Generator().manual_seed(1)), beta=10.0,
+                       detach_color_weights=True)
+    assert len(calls) == 1
 
 
-def write_scannet(dst, n, bad_pose=None, colour_scale=1):
-    """data/tiny as exported ScanNet frames under frames/: N.jpg colour (colour_scale x the
-    depth's size), depth in mm, pose/N.txt with -inf in frame bad_pose, intrinsic_color.txt."""
-    import imageio.v3 as iio
-    from PIL import Image
-    root = dst / "frames"
-    for sub in ("color", "depth", "pose", "intrinsic"):
-        (root / sub).mkdir(parents=True)
-    meta = tiny_meta()
-    for i, (colour, depth, c2w) in enumerate(tiny_frames(n)):
-        big = Image.fromarray(colour).resize((96 * colour_scale, 72 * colour_scale))
-        iio.imwrite(root / "color" / f"{i}.jpg", np.asarray(big), quality=95)
-        iio.imwrite(root / "depth" / f"{i}.png", np.round(depth * 1000).astype(np.uint16))
-        np.savetxt(root / "pose" / f"{i}.txt", np.full((4, 4), -np.inf) if i == bad_pose else c2w)
-    s = colour_scale  # colour intrinsics of the larger colour image
-    K = np.array([[meta["fx"] * s, 0, (meta["cx"] + 0.5) * s - 0.5, 0],
-                  [0, meta["fy"] * s, (meta["cy"] + 0.5) * s - 0.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-    np.savetxt(root / "intrinsic" / "intrinsic_color.txt", K)
-    (dst / "scene.json").write_text(json.dumps({"bound": meta["bound"], "config": meta["config"]}))
+def test_rays_whose_surface_lies_outside_the_bound_are_skipped():
+    """As the authors: a ray whose measured surface point is outside the map's bound trains
+    nothing (the clamped border cells would otherwise learn it)."""
+    torch.manual_seed(0)
+    cfg = small_cfg()
+    model = dfslam.SceneModel(cfg, [[-1, 1], [-1, 1], [0, 2]])
+    K, g = (50.0, 50.0, 31.5, 31.5), torch.Generator().manual_seed(0)
+    uv = torch.tensor([[31, 31], [20, 40], [0, 0]])
+    depth = torch.tensor([1.0, 1.5, 1.9])  # the corner pixel's point lies outside the bound
+    rgb = torch.rand(3, 3, generator=g)
+    loss = lambda rays: dfslam.frame_loss(
+        model, cfg, K, uv[rays], torch.eye(4).expand(len(rays), 4, 4), rgb[rays], depth[rays],
+        torch.Generator().manual_seed(1), weights=cfg.map_weights, outlier=float("inf"))[1]
+    inside, everything = loss([0, 1]), loss([0, 1, 2])
+    torch.testing.assert_close(everything.colour, inside.colour)
+    torch.testing.assert_close(everything.depth, inside.depth)
 
 
+def test_tracking_skips_rays_whose_depth_error_is_an_outlier(monkeypatch):
+    """The outlier mask: a ray whose depth error exceeds `outlier` x the median drops out of the
+    depth term (and the SDF terms); the colour term keeps it. Rendering is replaced by one whose
+    depth errors are set: 1 cm on every ray, 1 m on ray 0."""
+    n, cfg = 40, small_cfg()
+    error = torch.full((n,), 0.01)
+    error[0] = 1.0
+    fake = lambda model, cfg, K, uv, c2w, depth_m, gen: (
+        torch.zeros(len(uv), 3), depth_m - error[:len(uv)], torch.zeros(len(uv), 4),
+        depth_m[:, None] + torch.linspace(-0.1, 0.1, 4))
+    monkeypatch.setattr(dfslam, "render_pixels", fake)
+    model = dfslam.SceneModel(cfg, [[-3, 3], [-3, 3], [-1, 5]])
+    uv, depth = torch.full((n, 2), 30), torch.full((n,), 2.0)
+    terms = lambda outlier: dfslam.frame_loss(
+        model, cfg, (50.0, 50.0, 31.5, 31.5), uv, torch.eye(4).expand(n, 4, 4),
+        torch.full((n, 3), 0.5), depth, None, weights=cfg.track_weights, outlier=outlier)[1]
+    masked, kept = terms(10.0), terms(float("inf"))
+    assert math.isclose(masked.depth.item(), 0.01 ** 2, rel_tol=1e-4)  # ray 0 left out
+    assert math.isclose(kept.depth.item(), (39 * 0.01 ** 2 + 1) / 40, rel_tol=1e-4)
+    assert math.isclose(masked.colour.item(), 0.25, rel_tol=1e-6) and masked.colour == kept.colour
+
+
+def test_volume_rendering_switch_picks_each_branchs_own_formula():
+    """Eq. (6) and the ablation, each against its formula written out: feature integration
+    decodes the integrated feature, volume rendering integrates decoded colours."""
+    g = torch.Generator().manual_seed(9)
+    torch.manual_seed(9)
+    model = dfslam.SceneModel(small_cfg(), [[-1, 1]] * 3)
+    for p in model.parameters():
+        p.data = torch.randn(p.shape, generator=g)
+    model.geo_decoder = torch.nn.Linear(18, 1)  # s = 0.3 everywhere: weights spread along rays
+    torch.nn.init.zeros_(model.geo_decoder.weight)
+    torch.nn.init.constant_(model.geo_decoder.bias, 0.3)
+    rays_o, rays_d, z = ray_batch(g)
+    x = (rays_o[:, None] + z[..., None] * rays_d[:, None]).reshape(-1, 3)
+    w = dfslam.sdf_to_weights(model.sdf(x).view(z.shape), 10.0)  # (R, S)
+    f_a = model.app(x).view(*z.shape, -1)
+    decode = model.color_decoder
+    integrated = torch.stack([decode(sum(w[r, i] * f_a[r, i] for i in range(z.shape[1]))[None])[0]
+                              for r in range(len(z))])
+    composited = torch.stack([sum(w[r, i] * decode(f_a[r, i][None])[0] for i in range(z.shape[1]))
+                              for r in range(len(z))])
+    for volume, oracle in ((False, integrated), (True, composited)):
+        rgb = dfslam.render_rays(model, rays_o, rays_d, z, beta=10.0, detach_color_weights=True,
+                                 volume_rendering=volume)[0]
+        torch.testing.assert_close(rgb, oracle, atol=1e-5, rtol=1e-4)
+    assert (integrated - composited).abs().max() > 1e-3  # the two formulas do differ here
+
+
+def test_loss_weights_are_the_authors_and_each_phase_uses_its_own(tiny_model, monkeypatch):
+    """Config's weights pinned to their sources (the authors' tracker and mapper on Replica), and
+    tracking passes track_weights to the loss while mapping passes map_weights."""
+    assert dfslam.Config().track_weights == dfslam.Losses(
+        colour=5.0, depth=0.1, free_space=10.0, sdf_centre=5000.0, sdf_tail=50.0)
+    assert dfslam.Config().map_weights == dfslam.Losses(
+        colour=5.0, depth=0.1, free_space=5.0, sdf_centre=2000.0, sdf_tail=10.0)
+    scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, track_iters=1, map_iters=1, track_weights=dfslam.Losses(
+        1, 2, 3, 4, 5), map_weights=dfslam.Losses(6, 7, 8, 9, 10))
+    seen, frame_loss = [], dfslam.frame_loss
+    monkeypatch.setattr(dfslam, "frame_loss", lambda *a, weights, **kw: seen.append(weights) or
+                        frame_loss(*a, weights=weights, **kw))
+    colour, depth = dfslam.read_frame(scene, 2)
+    T, g = torch.tensor(scene.poses[2], dtype=torch.float32), torch.Generator().manual_seed(0)
+    dfslam.track(model, cfg, scene.K, colour, depth, T, g)
+    dfslam.map_window(model, cfg, scene.K, [dfslam.make_keyframe(colour, depth, T, 6553.5)], 1,
+                      1, g)
+    assert seen == [cfg.track_weights, cfg.map_weights]
+
+
+def test_the_loop_initialises_each_frame_by_constant_velocity(monkeypatch):
+    """Eq. (12) at its call site: with tracking replaced by 'return the true pose', each frame
+    starts exactly where uniform motion puts it (frame 1 from frame 0's pose)."""
+    A = rodrigues(torch.tensor([0.02, -0.01, 0.015, 0.01, 0.02, -0.015], dtype=torch.float64))
+    truth = [torch.eye(4, dtype=torch.float64)]
+    for _ in range(5):
+        truth.append(truth[-1] @ A)
+    truth = [T.float() for T in truth]
+    starts = []
+    def fake_track(model, cfg, K, colour, depth, T_init, gen):
+        starts.append(T_init)
+        return truth[len(starts)], 0.0
+    monkeypatch.setattr(dfslam, "track", fake_track)
+    monkeypatch.setattr(dfslam, "map_keyframe", lambda model, cfg, K, kfs, frame, gen: (frame.c2w, 0.0))
+    frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 6
+    steps = list(dfslam.slam(None, small_cfg(), (8.0, 8.0, 3.5, 3.5), frames, 6, truth[0], 1000.0,
+                             None))
+    torch.testing.assert_close(starts[0], truth[0])  # frame 1: no velocity yet
+    for k in range(2, 6):
+        torch.testing.assert_close(starts[k - 1], truth[k], atol=1e-5, rtol=0)
+    assert [s[0] for s in steps][1:] == truth[1:]
+
+
+def test_a_frame_with_depth_only_in_the_tracking_border_keeps_its_guess_and_edge_scales(tiny_model):
+    scene, cfg, model = tiny_model
+    colour, depth = dfslam.read_frame(scene, 6)
+    ring = torch.zeros_like(depth)
+    ring[:10], ring[-10:], ring[:, :10], ring[:, -10:] = (1.5,) * 4  # depth only near the border
+    T = torch.tensor(scene.poses[6], dtype=torch.float32)
+    g = torch.Generator().manual_seed(0)
+    edge = dataclasses.replace(cfg, track_edge=12, track_iters=1)
+    assert dfslam.track(model, edge, scene.K, colour, ring, T, g) == (T, None)
+    halved = dataclasses.replace(edge, downscale=2)  # 12 input pixels are 6 of these
+    assert dfslam.track(model, halved, scene.K, colour, ring, T, g)[1] is not None
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model):
+    scene, cfg, model = tiny_model
+    model = dfslam.SceneModel(cfg, scene.bound).cuda()
+    colour, depth = (t.cuda() for t in dfslam.read_frame(scene, 2))
+    T, g = torch.tensor(scene.poses[2], dtype=torch.float32).cuda(), torch.Generator("cuda")
+    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
+    one = dataclasses.replace(cfg, track_iters=1)
+    dfslam.track(model, one, scene.K, colour, depth, T, g)  # warm-up
+    frame_loss = dfslam.frame_loss
+    def strict(*args, **kwargs):  # an iteration's work, under the sync check
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            return frame_loss(*args, **kwargs)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    dfslam.frame_loss = strict
+    try:
+        dfslam.track(model, one, scene.K, colour, depth, T, g)
+        dfslam.map_window(model, one, scene.K, [kf, kf], 1, 1, g)
+    finally:
+        dfslam.frame_loss = frame_loss
+
+
+def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
+    """Same seed: the lookup is bit-identical on any thread count (its split is fixed); the
+    decoders' BLAS reductions are not, by 1 ulp, so 9 frames agree to a micrometre, not a bit."""
+    before, traj = torch.get_num_threads(), {}
+    try:
+        for threads in (1, 3):
+            torch.set_num_threads(threads)
+            assert dfslam.main(["--scene", TINY, "--frames", "9", "--map-iters-first", "20",
+                                "--device", "cpu", "--out", str(tmp_path / str(threads))]) == 0
+            traj[threads] = np.loadtxt(tmp_path / str(threads) / "traj_est.txt")[:, 1:4]
+    finally:
+        torch.set_num_threads(before)
+    assert np.abs(traj[1] - traj[3]).max() < 1e-5  # metres
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    """data/tiny's scene, settings and a map fitted to its first frame (a few seconds)."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg, log=lambda s: None)
+    torch.manual_seed(0)
+    model = dfslam.SceneModel(cfg, scene.bound)
+    colour, depth = dfslam.read_frame(scene, 0)
+    kf = dfslam.make_keyframe(colour, depth, torch.tensor(scene.poses[0], dtype=torch.float32),
+                              scene.depth_scale)
+    dfslam.map_window(model, cfg, scene.K, [kf], 40, 1, torch.Generator().manual_seed(0))
+    return scene, cfg, model
+
+
+# ---- the scene layout, custom data, bad input ---------------------------------------------
 def copy_tiny(dst, n, meta=None, traj=True):
-    """The first n frames of data/tiny in its own (Replica) layout, scene.json replaced by meta."""
-    import shutil
+    """The first n frames of data/tiny in its own layout, scene.json replaced by meta."""
     (dst / "results").mkdir(parents=True)
     for i in range(n):
         for kind in ("frame", "depth"):
@@ -684,82 +970,15 @@ def copy_tiny(dst, n, meta=None, traj=True):
     return dst
 
 
-def test_tum_reader_associates_jittered_stamps_and_reads_scalar_last_quaternions(tmp_path):
-    write_tum(tmp_path / "rgbd_dataset_freiburg3_tiny", 14, drop=(3, 7, 8, 9, 10, 11))
-    scene = dfslam.load_scene(str(tmp_path / "rgbd_dataset_freiburg3_tiny"))
-    # frame 3's depth is missing, frame 2's is 29 ms away: frame 3 is kept with it; 7-11 are
-    # missing together, so frame 9 has no depth within 0.08 s (6 and 12 are 67 ms from 8 and 10)
-    kept = [0, 1, 2, 3, 4, 5, 6, 7, 8, 10, 11, 12, 13]
-    assert scene.layout == "tum" and len(scene.colour_paths) == len(kept)
-    assert scene.timestamps == [f"{1305031452.0 + i / 30:.6f}" for i in kept]
-    assert os.path.basename(scene.depth_paths[3]) == f"{1305031452.0 + 2 / 30 + 0.004:.6f}.png"
-    src = [c2w for _, _, c2w in tiny_frames(14)]
-    assert np.allclose(scene.poses, np.array(src)[kept], atol=1e-8)
-    assert scene.K == (72.0, 72.0, 47.5, 35.5) and scene.depth_scale == 5000.0
-    colour, depth = dfslam.read_frame(scene, 0)
-    _, d0, _ = next(tiny_frames(1))
-    assert torch.allclose(depth.double(), torch.tensor(d0), atol=1e-4)  # 0.2 mm steps
-
-
-def test_tum_quaternion_is_scalar_last_as_scipy_reads_it(tmp_path):
-    write_tum(tmp_path / "rgbd_dataset_freiburg3_q", 2)
-    q = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_quat()  # (x, y, z, w)
-    gt = "\n".join(f"{1305031452.0 + i / 30:.4f} 1 2 3 " + " ".join(map(str, q)) for i in (0, 1))
-    (tmp_path / "rgbd_dataset_freiburg3_q" / "groundtruth.txt").write_text(gt + "\n")
-    scene = dfslam.load_scene(str(tmp_path / "rgbd_dataset_freiburg3_q"))
-    R = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix()
-    assert np.allclose(scene.poses[0][:3, :3], R) and np.allclose(scene.poses[0][:3, 3], [1, 2, 3])
-
-
-def test_tum_camera_from_the_folder_name_and_undistortion(tmp_path):
-    write_tum(tmp_path / "rgbd_dataset_freiburg1_desk", 1)
-    (tmp_path / "rgbd_dataset_freiburg1_desk" / "scene.json").unlink()
-    scene = dfslam.load_scene(str(tmp_path / "rgbd_dataset_freiburg1_desk"))
-    assert scene.K == (517.3, 516.5, 318.6, 255.3) and scene.depth_scale == 5000.0
-    assert scene.distortion == (517.3, 516.5, 318.6, 255.3, 0.2624, -0.9531, -0.0054, 0.0026,
-                                1.1633)
-    # a ramp image whose value is its own column: undistorted, each pixel holds the column the
-    # lens imaged it at, the Brown-Conrady model written out here
-    H, W = 480, 640
-    ramp = np.broadcast_to(np.arange(W, dtype=np.float64)[None, :, None], (H, W, 3))
-    out = dfslam.undistort(ramp, scene.distortion)
-    fx, fy, cx, cy, k1, k2, p1, p2, k3 = scene.distortion
-    for v, u in [(100, 100), (240, 320), (400, 550)]:
-        x, y = (u - cx) / fx, (v - cy) / fy
-        r2 = x * x + y * y
-        xd = x * (1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3) + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        assert abs(out[v, u, 0] - (fx * xd + cx)) < 1e-6
-    assert np.allclose(dfslam.undistort(ramp, (fx, fy, cx, cy, 0, 0, 0, 0, 0)), ramp)
-
-
-def test_scannet_reader_sorts_by_number_resizes_colour_and_keeps_unknown_poses(tmp_path):
-    write_scannet(tmp_path / "scene0000_00", 12, bad_pose=5, colour_scale=2)
-    scene = dfslam.load_scene(str(tmp_path / "scene0000_00"))
-    assert scene.layout == "scannet" and scene.timestamps == list(range(12))  # 10, 11 after 9
-    assert [os.path.basename(p) for p in scene.colour_paths[9:11]] == ["9.jpg", "10.jpg"]
-    assert scene.K == pytest.approx((72.0, 72.0, 47.5, 35.5)) and (scene.H, scene.W) == (72, 96)
-    assert not np.isfinite(scene.poses[5]).any() and np.isfinite(scene.poses[6]).all()
-    colour, depth = dfslam.read_frame(scene, 11)  # 192 x 144 colour resized to 96 x 72
-    c11, d11, _ = list(tiny_frames(12))[11]
-    assert colour.shape == (72, 96, 3) and torch.allclose(depth.double(), torch.tensor(d11),
-                                                          atol=6e-4)
-    assert (colour - torch.tensor(c11 / 255.0)).abs().mean() < 0.03
-
-
-def test_scannet_reader_without_a_frames_level(tmp_path):
-    import shutil
-    write_scannet(tmp_path / "s", 3)
-    for sub in ("color", "depth", "pose", "intrinsic"):
-        shutil.move(str(tmp_path / "s" / "frames" / sub), str(tmp_path / "s" / sub))
-    (tmp_path / "s" / "frames").rmdir()
-    scene = dfslam.load_scene(str(tmp_path / "s"))
-    assert scene.layout == "scannet" and len(scene.colour_paths) == 3
-    assert np.allclose(scene.poses[2], list(tiny_frames(3))[2][2], atol=1e-6)
+def tiny_meta(**changes):
+    """data/tiny's scene.json with some keys changed (None: dropped)."""
+    meta = {**json.load(open(os.path.join(TINY, "scene.json"))), **changes}
+    return {k: v for k, v in meta.items() if v is not None}
 
 
 def test_downscale_and_crop_shrink_images_and_intrinsics_together():
     scene = dfslam.load_scene(TINY)
-    cfg = dfslam.resolve_config(scene, {"downscale": 2, "crop_edge": 2})
+    cfg = dfslam.as_config({**scene.config, "downscale": 2, "crop_edge": 2})
     small = dfslam.prepare_scene(scene, cfg, log=lambda s: None)
     assert (small.H, small.W) == (34, 46)
     colour, depth = dfslam.read_frame(small, 5)
@@ -767,36 +986,22 @@ def test_downscale_and_crop_shrink_images_and_intrinsics_together():
     assert colour.shape == (34, 46, 3) and depth.shape == (34, 46)
     torch.testing.assert_close(colour[3, 4], big_c[8:10, 10:12].mean((0, 1)))  # 2 + 2 * (3, 4)
     assert depth[3, 4] in big_d[8:10, 10:12]  # a measured value, not a blend across an edge
-    # the same world point through both cameras: pixel centres map onto each other
-    (fx, fy, cx, cy), (Fx, Fy, Cx, Cy) = small.K, scene.K
-    u, v = 4, 3
-    x = ((u - cx) / fx, (v - cy) / fy)
-    U, V = 2 + 2 * u + 0.5, 2 + 2 * v + 0.5  # the block's centre in the source image
-    assert np.allclose(x, ((U - Cx) / Fx, (V - Cy) / Fy))
+    (fx, fy, cx, cy), (Fx, Fy, Cx, Cy) = small.K, scene.K  # pixel centres map onto each other
+    x = ((4 - cx) / fx, (3 - cy) / fy)
+    assert np.allclose(x, ((2 + 2 * 4 + 0.5 - Cx) / Fx, (2 + 2 * 3 + 0.5 - Cy) / Fy))
 
 
-def test_tiny_in_tum_and_scannet_layouts_gives_the_same_ate(tmp_path):
-    """data/tiny converted to the two other layouts, run with the same settings (the Replica
-    preset plus scene.json's config; the other presets change iterations and crop)."""
-    n = 20
-    write_tum(tmp_path / "rgbd_dataset_freiburg3_tiny", n)
-    write_scannet(tmp_path / "scene_tiny", n, bad_pose=7)
-    copy_tiny(tmp_path / "replica_tiny", n)
-    ate = {}
-    for name in ("replica_tiny", "rgbd_dataset_freiburg3_tiny", "scene_tiny"):
-        out = tmp_path / "out" / name
-        assert dfslam.main(["--scene", str(tmp_path / name), "--out", str(out), "--preset",
-                            "replica", "--device", "cpu"]) == 0
-        ate[name] = json.load(open(out / "metrics.json"))["ate_rmse_cm"]
-    assert len((tmp_path / "out" / "scene_tiny" / "traj_gt.txt").read_text().splitlines()) == n - 1
-    stamp = (tmp_path / "out" / "rgbd_dataset_freiburg3_tiny" / "traj_est.txt").read_text().split()[0]
-    assert stamp == "1305031452.000000"  # TUM's own timestamps, so evo pairs with groundtruth.txt
-    assert ate["replica_tiny"] < 1.0
-    for name, value in ate.items():
-        assert abs(value - ate["replica_tiny"]) < 0.2, ate
+def test_unknown_poses_and_timestamps_files(tmp_path):
+    d = copy_tiny(tmp_path / "s", 4)
+    lines = (d / "traj.txt").read_text().splitlines()
+    (d / "traj.txt").write_text("\n".join(lines[:2] + [" ".join(["nan"] * 16)] + lines[3:]) + "\n")
+    (d / "timestamps.txt").write_text("".join(f"17.{k:06d}\n" for k in range(4)))
+    scene = dfslam.load_scene(str(d))
+    assert np.isnan(scene.poses[2]).all() and np.isfinite(scene.poses[3]).all()
+    assert scene.timestamps == [f"17.{k:06d}" for k in range(4)]
 
 
-def test_no_ground_truth_no_bound_and_a_frame_without_depth(tmp_path, capsys):
+def test_slow_no_ground_truth_no_bound_and_a_frame_without_depth(tmp_path, capsys):
     import imageio.v3 as iio
     scene = copy_tiny(tmp_path / "custom", 5, meta=tiny_meta(bound=None), traj=False)
     iio.imwrite(scene / "results" / "depth000002.png", np.zeros((72, 96), np.uint16))
@@ -830,14 +1035,20 @@ def bad_scene(tmp_path, kind):
         (d / "traj.txt").write_text("\n".join([" ".join(["nan"] * 16)] + lines[1:]) + "\n")
     elif kind == "short traj":
         (d / "traj.txt").write_text((d / "traj.txt").read_text().splitlines()[0] + "\n")
+    elif kind == "short timestamps":
+        (d / "timestamps.txt").write_text("0.0\n")
     elif kind == "bound misses camera":
         (d / "scene.json").write_text(json.dumps(tiny_meta(bound=[[5, 6], [5, 6], [5, 6]])))
     elif kind == "bad bound":
         (d / "scene.json").write_text(json.dumps(tiny_meta(bound=[[0, 1], [0, 1]])))
+    elif kind == "not json":
+        (d / "scene.json").write_text("{'H': 72")
     elif kind == "unknown key":
         (d / "scene.json").write_text(json.dumps(tiny_meta(focal=72)))
     elif kind == "unknown config key":
         (d / "scene.json").write_text(json.dumps(tiny_meta(config={"track_iter": 3})))
+    elif kind == "bad loss weights":
+        (d / "scene.json").write_text(json.dumps(tiny_meta(config={"map_weights": [1, 2]})))
     return d
 
 
@@ -845,9 +1056,11 @@ def bad_scene(tmp_path, kind):
     ("no frames", "0 colour and 0 depth frames"), ("truncated image", "frame000001.png"),
     ("sizes differ", "do not match the camera"), ("first depth zero", "no valid depth"),
     ("nan pose", "pose is not finite"), ("short traj", "1 lines of 16 numbers for 3 frames"),
+    ("short timestamps", "timestamps.txt: 1 lines for 3 frames"),
     ("bound misses camera", "does not contain the first camera"), ("unknown key", "'focal'"),
-    ("bad bound", "'bound' is not [[xmin, xmax]"),
-    ("unknown config key", "unknown config key(s) ['track_iter']")])
+    ("bad bound", "'bound' is not [[xmin, xmax]"), ("not json", "not JSON"),
+    ("unknown config key", "unknown config key(s) ['track_iter']"),
+    ("bad loss weights", "sdf_centre")])
 def test_each_bad_input_exits_2_with_one_line_naming_it(tmp_path, capsys, kind, message):
     d = bad_scene(tmp_path, kind)
     assert dfslam.main(["--scene", str(d), "--out", str(tmp_path / "o"), "--device", "cpu",
@@ -860,6 +1073,8 @@ def test_each_bad_input_exits_2_with_one_line_naming_it(tmp_path, capsys, kind, 
 def test_a_tracking_border_wider_than_the_image_exits_2(capsys):
     assert dfslam.main(["--scene", TINY, "--track-edge", "36"]) == 2
     assert "leaves no pixels" in capsys.readouterr().err
+    assert dfslam.main(["--scene", TINY, "--track-edge", "60", "--downscale", "2"]) == 2  # 30 of 36
+    assert "leaves no pixels" in capsys.readouterr().err
 
 
 def test_unknown_flag_and_unavailable_device_exit_2(capsys):
@@ -871,23 +1086,192 @@ def test_unknown_flag_and_unavailable_device_exit_2(capsys):
         assert "not available" in capsys.readouterr().err
 
 
-# ---- benchmark and the paper's Fig. 7 -------------------------------------------------------
-def test_bench_times_every_line_and_its_ratios():
-    cfg = small_cfg(track_pixels=64, map_pixels=128, track_iters=2, map_iters=2, bench_reps=1,
-                    track_edge=2, device="cpu")
-    t = dfslam.bench(cfg, [[-1, 1], [-1, 1], [0, 2]], 24, 32)
-    for key in ("track_iter", "track_floor", "map_iter", "map_floor", "lookup_stacked_2d",
-                "lookup_grid_sample_3d", "render_feature_integration", "render_volume"):
-        assert t[key] > 0, key
-    assert t["map_ratio"] == t["map_iter"] / t["map_floor"] and t["samples"] == 20
-    assert t["n_params"] == sum(p.numel() for p in dfslam.SceneModel(
-        cfg, [[-1, 1], [-1, 1], [0, 2]]).parameters())
+def test_loss_weights_from_scene_json_as_a_list_or_by_name():
+    cfg = dfslam.as_config({"track_weights": [1, 2, 3, 4, 5], "map_weights": {"sdf_centre": 6000}})
+    assert cfg.track_weights == dfslam.Losses(1, 2, 3, 4, 5)
+    assert cfg.map_weights == dfslam.Config().map_weights._replace(sdf_centre=6000)
 
 
-def test_fig7_factor_grids_constant_dense_cubic_planes_quadratic():
-    rows = dfslam.size_curve(small_cfg(), (5, 10, 20, 40))
-    assert len({r[1] for r in rows}) == 1  # the factor grids: the same count at every size
-    for (L0, _, dense0, planes0), (L1, _, dense1, planes1) in zip(rows, rows[1:]):
-        assert 7 < dense1 / dense0 < 9 and 3.5 < planes1 / planes0 < 4.5  # x2 side: x8, x4
-    picture = dfslam.size_picture(rows)
-    assert picture.shape == (480, 480, 3) and picture.dtype == np.uint8
+# ---- the converters: TUM RGB-D and ScanNet into the scene layout ---------------------------
+def tiny_frames(n):
+    """The first n frames of data/tiny: colour uint8 (H, W, 3), depth in metres, c2w (4, 4)."""
+    import imageio.v3 as iio
+    scene = dfslam.load_scene(TINY)
+    for i in range(n):
+        depth = iio.imread(scene.depth_paths[i]).astype(np.float64) / scene.depth_scale
+        yield iio.imread(scene.colour_paths[i])[..., :3], depth, scene.poses[i]
+
+
+def write_tum(dst, n, drop_depth=(), drop_pose=(), jitter=0.004, camera=True):
+    """data/tiny as a TUM RGB-D recording: 30 Hz colour; depth stamps jittered by +-jitter s,
+    frames in drop_depth without depth; ground truth 3 ms after the colour, scalar-last
+    quaternions, frames in drop_pose without one; depth x 5000; the camera in scene.json."""
+    import imageio.v3 as iio
+    for sub in ("rgb", "depth"):
+        (dst / sub).mkdir(parents=True)
+    rgb, dep, gt = ["# color images"], ["# depth maps"], ["# timestamp tx ty tz qx qy qz qw"]
+    for i, (colour, depth, c2w) in enumerate(tiny_frames(n)):
+        t = 1305031452.0 + i / 30
+        iio.imwrite(dst / "rgb" / f"{t:.6f}.png", colour)
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        if i not in drop_depth:
+            td = t + jitter * (-1) ** i
+            iio.imwrite(dst / "depth" / f"{td:.6f}.png", np.round(depth * 5000).astype(np.uint16))
+            dep.append(f"{td:.6f} depth/{td:.6f}.png")
+        if i not in drop_pose:
+            q = Rotation.from_matrix(c2w[:3, :3]).as_quat()  # scalar last
+            gt.append(f"{t + 0.003:.4f} " + " ".join(f"{v:.9f}" for v in [*c2w[:3, 3], *q]))
+    for name, lines in (("rgb.txt", rgb), ("depth.txt", dep), ("groundtruth.txt", gt)):
+        (dst / name).write_text("\n".join(lines) + "\n")
+    if camera:
+        (dst / "scene.json").write_text(json.dumps({k: v for k, v in tiny_meta().items()
+                                                    if k in ("fx", "fy", "cx", "cy", "bound")}))
+
+
+def write_scannet(dst, n, bad_pose=None, colour_scale=1):
+    """data/tiny as SensReader's export under frames/: N.jpg colour (colour_scale x the depth's
+    size), depth in mm, pose/N.txt with -inf in frame bad_pose, intrinsic_color.txt."""
+    import imageio.v3 as iio
+    from PIL import Image
+    root = dst / "frames"
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        (root / sub).mkdir(parents=True)
+    meta = tiny_meta()
+    for i, (colour, depth, c2w) in enumerate(tiny_frames(n)):
+        big = Image.fromarray(colour).resize((96 * colour_scale, 72 * colour_scale))
+        iio.imwrite(root / "color" / f"{i}.jpg", np.asarray(big), quality=95)
+        iio.imwrite(root / "depth" / f"{i}.png", np.round(depth * 1000).astype(np.uint16))
+        np.savetxt(root / "pose" / f"{i}.txt", np.full((4, 4), -np.inf) if i == bad_pose else c2w)
+    s = colour_scale  # colour intrinsics of the larger colour image
+    K = np.array([[meta["fx"] * s, 0, (meta["cx"] + 0.5) * s - 0.5, 0],
+                  [0, meta["fy"] * s, (meta["cy"] + 0.5) * s - 0.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    np.savetxt(root / "intrinsic" / "intrinsic_color.txt", K)
+    (dst / "scene.json").write_text(json.dumps({"bound": meta["bound"]}))
+
+
+def test_tum_association_with_jittered_stamps_missing_depth_and_missing_poses(tmp_path, capsys):
+    prepare = data_script("prepare_tum")
+    poses_dropped = (0, 1, 2, 3, 14, 15, 16, 17, 18)
+    write_tum(tmp_path / "rec", 20, drop_depth=(3, 7, 8, 9, 10, 11), drop_pose=poses_dropped)
+    assert prepare.convert([str(tmp_path / "rec"), str(tmp_path / "out")]) is None
+    scene = dfslam.load_scene(str(tmp_path / "out"))
+    # depth: frame 3's is missing and frame 2's is 29 ms away, so frame 3 takes it; 7-11 are
+    # missing together, so frame 9 has none within 0.08 s (6 and 12 are 96 and 104 ms away);
+    # poses: frames 0 and 1 have none within 0.08 s (4 is 133 and 100 ms away) and frame 0 needs
+    # one (the map's origin), so the sequence starts at frame 2, which takes frame 4's (67 ms);
+    # frame 16 has none (13 and 19 are 100 ms away): a row of NaN
+    kept = [2, 3, 4, 5, 6, 7, 8, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+    assert scene.timestamps == [f"{1305031452.0 + i / 30:.6f}" for i in kept]
+    truth = list(tiny_frames(20))
+    for k, i in enumerate(kept):
+        if i == 16:
+            assert np.isnan(scene.poses[k]).all()
+        else:
+            nearest = min((j for j in range(20) if j not in poses_dropped), key=lambda j: abs(j - i))
+            assert np.allclose(scene.poses[k], truth[nearest][2], atol=1e-8)  # scalar-last read
+    _, depth = dfslam.read_frame(scene, kept.index(3))
+    assert torch.allclose(depth.double(), torch.tensor(truth[2][1]), atol=1e-4)  # frame 2's
+    assert scene.depth_scale == 5000.0 and scene.K == (72.0, 72.0, 47.5, 35.5)
+    assert f"wrote {len(kept)} frames" in capsys.readouterr().out
+
+
+def test_tum_quaternion_is_scalar_last_as_scipy_reads_it(tmp_path):
+    prepare = data_script("prepare_tum")
+    write_tum(tmp_path / "rec", 2)
+    q = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_quat()  # (x, y, z, w)
+    gt = "\n".join(f"{1305031452.0 + i / 30:.4f} 1 2 3 " + " ".join(map(str, q)) for i in (0, 1))
+    (tmp_path / "rec" / "groundtruth.txt").write_text(gt + "\n")
+    prepare.convert([str(tmp_path / "rec"), str(tmp_path / "out")])
+    T = np.loadtxt(tmp_path / "out" / "traj.txt")[0].reshape(4, 4)
+    R = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix()
+    assert np.allclose(T[:3, :3], R) and np.allclose(T[:3, 3], [1, 2, 3])
+
+
+def test_tum_freiburg_camera_by_name_and_undistortion_by_the_lens_model(tmp_path):
+    prepare = data_script("prepare_tum")
+    src = tmp_path / "rgbd_dataset_freiburg1_desk"
+    write_tum(src, 2, camera=False)
+    prepare.convert([str(src), str(tmp_path / "out"), "--frames", "1"])
+    meta = json.load(open(tmp_path / "out" / "scene.json"))
+    assert [meta[k] for k in ("fx", "fy", "cx", "cy", "depth_scale")] == [517.3, 516.5, 318.6,
+                                                                          255.3, 5000.0]
+    assert meta["config"]["track_weights"] == {"sdf_centre": 6000.0}  # the authors' fr1 weight
+    assert (meta["config"]["track_iters"], meta["config"]["map_iters"]) == (15, 30)  # paper
+    # an image that varies along both axes: undistorted, each pixel holds the value at the point
+    # where the lens imaged its ray, OpenCV's model written out here
+    H, W = 480, 640
+    v, u = np.mgrid[:H, :W].astype(float)
+    image = np.stack([u, v, u + 2 * v], -1)
+    intr, dist = prepare.CAMERAS["freiburg1"]
+    out = prepare.undistort(image, intr, dist)
+    (fx, fy, cx, cy), (k1, k2, p1, p2, k3) = intr, dist
+    for r, c in [(100, 100), (240, 320), (400, 550), (30, 600)]:
+        x, y = (c - cx) / fx, (r - cy) / fy
+        r2 = x * x + y * y
+        radial = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+        xd, yd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), \
+            y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        assert np.allclose(out[r, c, :2], [fx * xd + cx, fy * yd + cy], atol=1e-6)
+    assert np.allclose(prepare.undistort(image, intr, (0, 0, 0, 0, 0)), image)
+    assert len(list((tmp_path / "out" / "results").glob("frame*.png"))) == 1  # --frames 1
+
+
+def test_scannet_integer_names_larger_colour_and_an_unknown_pose(tmp_path):
+    prepare = data_script("prepare_scannet")
+    write_scannet(tmp_path / "scene0181_00", 12, bad_pose=5, colour_scale=2)
+    prepare.convert([str(tmp_path / "scene0181_00"), str(tmp_path / "out")])
+    scene = dfslam.load_scene(str(tmp_path / "out"))
+    assert scene.timestamps == [str(i) for i in range(12)]  # 10 and 11 after 9, not after 1
+    assert scene.K == pytest.approx((72.0, 72.0, 47.5, 35.5)) and (scene.H, scene.W) == (72, 96)
+    assert np.isnan(scene.poses[5]).all() and np.isfinite(scene.poses[6]).all()
+    truth = list(tiny_frames(12))
+    colour, depth = dfslam.read_frame(scene, 11)  # 192 x 144 colour resized to 96 x 72
+    assert torch.allclose(depth.double(), torch.tensor(truth[11][1]), atol=6e-4)
+    assert (colour - torch.tensor(truth[11][0] / 255.0)).abs().mean() < 0.03
+    assert np.allclose(scene.poses[10], truth[10][2], atol=1e-6)
+    assert scene.config["track_weights"] == {"sdf_centre": 500.0}  # the authors' scene0181
+
+
+def test_tiny_through_both_converters_gives_back_its_frames_camera_and_poses(tmp_path):
+    """data/tiny written as a TUM recording and as a ScanNet export, converted back: the same
+    frames (TUM's 0.2 mm depth steps, ScanNet's mm and jpg aside), camera and poses."""
+    n, tiny = 6, dfslam.load_scene(TINY)
+    write_tum(tmp_path / "tum", n)
+    write_scannet(tmp_path / "scannet", n, bad_pose=3)
+    data_script("prepare_tum").convert([str(tmp_path / "tum"), str(tmp_path / "from_tum")])
+    data_script("prepare_scannet").convert([str(tmp_path / "scannet"), str(tmp_path / "from_sn")])
+    for name, depth_step, colour_err in (("from_tum", 2e-4, 0), ("from_sn", 1e-3, 0.03)):
+        scene = dfslam.load_scene(str(tmp_path / name))
+        assert (scene.H, scene.W) == (tiny.H, tiny.W) and np.allclose(scene.K, tiny.K)
+        assert np.array_equal(scene.bound, tiny.bound)
+        for i in range(n):
+            (c, d), (c0, d0) = dfslam.read_frame(scene, i), dfslam.read_frame(tiny, i)
+            assert (d - d0).abs().max() <= depth_step / 2 + 1e-6
+            assert (c - c0).abs().mean() <= colour_err
+            if name == "from_sn" and i == 3:
+                assert np.isnan(scene.poses[i]).all()
+            else:
+                assert np.allclose(scene.poses[i], tiny.poses[i], atol=1e-8)
+
+
+@pytest.mark.parametrize("script,setup,message", [
+    ("prepare_tum", "missing", "no such folder"), ("prepare_tum", "no camera", "no camera"),
+    ("prepare_tum", "no depth list", "depth.txt"), ("prepare_tum", "not empty", "not empty"),
+    ("prepare_scannet", "missing", "no such folder"),
+    ("prepare_scannet", "count", "want as many of each")])
+def test_converters_exit_2_with_one_line_on_bad_input(tmp_path, capsys, script, setup, message):
+    src, dst = tmp_path / "src", tmp_path / "dst"
+    if script == "prepare_tum" and setup != "missing":
+        write_tum(src, 2, camera=setup != "no camera")
+        if setup == "no depth list":
+            (src / "depth.txt").unlink()
+        if setup == "not empty":
+            dst.mkdir()
+            (dst / "old.txt").write_text("x")
+    if script == "prepare_scannet" and setup == "count":
+        write_scannet(src, 3)
+        (src / "frames" / "depth" / "2.png").unlink()
+    module = data_script(script)
+    assert module.run_main(module.convert, [str(src), str(dst)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
