@@ -15,7 +15,7 @@ intrinsics (fx, fy, cx, cy); measured colour and depth are `colour`, `depth` (im
 
     python dfslam.py --scene data/tiny
 """
-import argparse, dataclasses, glob, inspect, json, math, os, sys, time
+import argparse, dataclasses, functools, glob, inspect, json, math, os, sys, time
 from pathlib import Path
 from typing import NamedTuple
 
@@ -89,7 +89,8 @@ class Config:
     map_betas: tuple = (0.9, 0.99)  # authors: a fresh Adam per mapping call
     joint_after: int = 4  # authors: refine window poses once more than 4 keyframes exist
     covis_pixels: int = 50  # authors: pixels back-projected to measure co-visibility
-    covis_points: int = 8  # authors: points per pixel, over [0.8 D, D + covis_behind]
+    covis_points: int = 8  # authors: points per pixel, over [covis_near D, D + covis_behind]
+    covis_near: float = 0.8  # authors: the nearest point, a fraction of the measured depth
     covis_behind: float = 0.5  # authors: metres behind the measured depth
     covis_margin: int = 20  # authors: image border (px) a projection must clear
     # -- reconstruction and evaluation (authors' meshing; the field's evaluation protocol)
@@ -185,25 +186,28 @@ def dct_atoms(channels, reso):
             for k in picks]
     return torch.stack([v / v.norm() for v in vols])[None]
 
-def trilinear(grid, u, align_corners):
-    """Trilinear interpolation of grid (1, C, D, H, W) at u (P, 3) = (x, y, z) in [-1, 1], border
-    padding -> (P, C). The paper's lookup, as torch writes it."""
-    out = nnf.grid_sample(grid, u.view(1, 1, 1, -1, 3), align_corners=align_corners,
+def trilinear(grid, t, align_corners):
+    """Trilinear interpolation of grid (1, C, D, H, W) at t (P, 3) = (x, y, z) in [0, 1] across
+    the grid (0 and 1: its end nodes if align_corners, else its outer cell edges), border padding
+    -> (P, C). The paper's lookup, as torch writes it."""
+    out = nnf.grid_sample(grid, (2 * t - 1).view(1, 1, 1, -1, 3), align_corners=align_corners,
                           padding_mode="border")  # (1, C, 1, 1, P)
     return out.view(grid.shape[1], -1).t()
 
-def trilinear_stacked(grid, u, align_corners, split):
-    """The same lookup (tested equal), faster on CPU, whose 3-D sampler is not vectorised and 2-D
-    one is: z-slices stacked into one (D H, W) image (a view), two bilinear lookups blended along
-    z. Points go in `split` batches, which run on parallel threads; a fixed split, not the thread
-    count, keeps the lookup's float sums the same on any machine."""
+def trilinear_stacked(grid, t, align_corners, split):
+    """The same lookup (tested equal; with align_corners, for t in [0, 1] only, as the periodic
+    basis always is), faster on CPU, whose 3-D sampler is not vectorised and 2-D one is: z-slices
+    stacked into one (D H, W) image (a view), two bilinear lookups blended along z. Points go in
+    `split` batches, run on parallel threads: a fixed split, not the thread count, keeps the
+    lookup's float sums the same on any machine."""
     _, C, D, H, W = grid.shape
-    cells = lambda c, n: ((c + 1) * (n - 1) / 2 if align_corners else ((c + 1) * n - 1) / 2)
-    x, y, z = (cells(c, n).clamp(0, n - 1) for c, n in zip(u.unbind(-1), (W, H, D)))  # border
+    n = t.new_tensor([W, H, D])  # CPU only: no host-to-device copy
+    pos = t * (n - 1) if align_corners else (t * n - 0.5).clamp(torch.zeros_like(n), n - 1)
+    x, y, z = pos.unbind(-1)  # (P,) each, in cells; border padding where a lookup can need it
     z0 = z.detach().floor().clamp(max=D - 2)  # the slice below each point (P,)
     rows = torch.stack([z0, z0 + 1]) * H + y  # (2, P) in the stacked image
     xy = torch.stack([x.expand_as(rows) * (2 / (W - 1)) - 1, rows * (2 / (D * H - 1)) - 1], -1)
-    P = len(u)  # padded to a multiple of split
+    P = len(t)  # padded to a multiple of split
     xy = nnf.pad(xy, (0, 0, 0, -P % split)).view(2, split, -1, 2).transpose(0, 1)  # (m, 2, P/m, 2)
     image = grid.view(1, C, D * H, W).expand(split, -1, -1, -1)  # a view: no copy
     v = nnf.grid_sample(image, xy, align_corners=True)  # (m, C, 2, P / m)
@@ -227,12 +231,11 @@ class FactorGrids(nn.Module):
 
     def forward(self, x):
         """Feature f(x) = b(x) * c(x), per channel, at world points x (P, 3) -> (P, C)."""
-        lookup = trilinear if x.device.type != "cpu" else (
-            lambda g, u, ac: trilinear_stacked(g, u, ac, self.split))
+        lookup = functools.partial(trilinear_stacked, split=self.split) if x.is_cpu else trilinear
         lo, hi = self.bound[:, 0], self.bound[:, 1]
-        b = torch.cat([lookup(B, 2 * periodic_coords(x, lo, p) - 1, True)  # nodes at the ends
+        b = torch.cat([lookup(B, periodic_coords(x, lo, p), True)  # a tile's ends: end nodes
                        for B, p in zip(self.basis, self.periods)], -1)  # (P, C)
-        c = lookup(self.coeff, 2 * (x - lo) / (hi - lo) - 1, False)  # cells, clamped at the bound
+        c = lookup(self.coeff, (x - lo) / (hi - lo), False)  # cells, clamped at the bound
         return b * c
 
 class SceneModel(nn.Module):
@@ -473,8 +476,8 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
         uv = sample_pixels((depth > 0)[None], cfg.covis_pixels, frame.valid_frac, gen)[0]
         rays_o, rays_d = pixel_rays(uv.float(), K, frame.c2w.expand(len(uv), 4, 4))
         D = depth[uv[:, 1], uv[:, 0], None]  # (P, 1)
-        t = torch.linspace(0, 1, cfg.covis_points, device=D.device)
-        z = 0.8 * D + (D + cfg.covis_behind - 0.8 * D) * t  # (P, covis_points)
+        z = torch.lerp(cfg.covis_near * D, D + cfg.covis_behind, torch.linspace(  # (P, points)
+            0, 1, cfg.covis_points, device=D.device))
         pts = (rays_o[:, None] + z[..., None] * rays_d[:, None]).reshape(-1, 3)
         overlap = covisibility(pts, torch.stack([kf.c2w for kf in keyframes]), K, *depth.shape,
                                cfg.covis_margin)

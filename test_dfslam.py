@@ -81,9 +81,11 @@ def test_both_lookups_match_the_hand_written_eight_corner_one(align_corners):
     grid = torch.randn(1, 3, 4, 5, 6, generator=g, dtype=torch.float64)
     u = torch.rand(40, 3, generator=g, dtype=torch.float64) * 2.4 - 1.2  # some outside: border
     u[:3] = torch.tensor([[-1.0, -1, -1], [1, 1, 1], [1, -1, 1]], dtype=torch.float64)  # corners
+    if align_corners:  # how the basis is looked up: periodic coordinates, inside the grid
+        u = u.clamp(-1, 1)
     slow = torch.stack([slow_trilinear(grid, p, align_corners, border=True) for p in u])
-    torch.testing.assert_close(dfslam.trilinear(grid, u, align_corners), slow)
-    torch.testing.assert_close(dfslam.trilinear_stacked(grid, u, align_corners, 3), slow)
+    torch.testing.assert_close(dfslam.trilinear(grid, (u + 1) / 2, align_corners), slow)
+    torch.testing.assert_close(dfslam.trilinear_stacked(grid, (u + 1) / 2, align_corners, 3), slow)
 
 
 @pytest.mark.parametrize("threads", [1, 3])
@@ -92,7 +94,7 @@ def test_stacked_lookup_equals_3d_grid_sample_with_gradients_on_any_thread_count
     bits whatever the thread count, since the points' split is fixed."""
     g = torch.Generator().manual_seed(5)
     grid = torch.randn(1, 2, 7, 5, 6, generator=g, dtype=torch.float64)  # uneven sizes
-    u = torch.rand(41, 3, generator=g, dtype=torch.float64) * 2 - 1  # 41: uneven split
+    u = torch.rand(41, 3, generator=g, dtype=torch.float64)  # in [0, 1]; 41: uneven split
     cotangent = torch.randn(41, 2, generator=g, dtype=torch.float64)
     results, before = [], torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -113,7 +115,7 @@ def test_stacked_lookup_equals_3d_grid_sample_with_gradients_on_any_thread_count
 
 def test_trilinear_at_grid_nodes_returns_node_values():
     grid = torch.arange(2 * 3 * 4 * 5, dtype=torch.float32).view(1, 2, 3, 4, 5)
-    u = torch.tensor([[1.0, -1 / 3, 1.0]])  # node (x=4, y=1, z=2) of a 5 x 4 x 3 grid
+    u = torch.tensor([[1.0, 1 / 3, 1.0]])  # node (x=4, y=1, z=2) of a 5 x 4 x 3 grid
     torch.testing.assert_close(dfslam.trilinear(grid, u, True)[0], grid[0, :, 2, 1, 4])
     torch.testing.assert_close(dfslam.trilinear_stacked(grid, u, True, 2)[0], grid[0, :, 2, 1, 4])
 

@@ -15,6 +15,8 @@ mesh_gt.ply (marching cubes of the analytic SDF, binary PLY).
 
     python data/make_tiny.py                       # rebuilds data/tiny exactly
     python data/make_tiny.py --out /tmp/room --seed 3 --width 320 --height 240 --frames 60
+    python data/make_tiny.py --width 1200 --height 680 --frames 20 --ss 1 --paper-settings \
+        --out data/room0_synth                     # Replica's frame size, the paper's settings
 
 Deterministic: the same arguments give byte-identical files. Uses numpy and scikit-image only.
 """
@@ -220,6 +222,8 @@ def main(argv=None):
     ap.add_argument("--height", type=int, default=72)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--ss", type=int, default=2, help="colour supersampling per axis")
+    ap.add_argument("--paper-settings", action="store_true",
+                    help="no 'config' in scene.json: dfslam.Config's defaults (the paper's) apply")
     a = ap.parse_args(argv)
     rng = np.random.default_rng(a.seed)
     obj = make_objects(rng)
@@ -239,7 +243,9 @@ def main(argv=None):
         print(f"frame {k + 1}/{a.frames}", end="\r", flush=True)
     np.savetxt(os.path.join(a.out, "traj.txt"), poses.reshape(len(poses), 16))
     scene = {"H": H, "W": W, "fx": K[0], "fy": K[1], "cx": K[2], "cy": K[3],
-             "depth_scale": DEPTH_SCALE, "bound": bound.round(4).tolist(), "config": CPU_CONFIG}
+             "depth_scale": DEPTH_SCALE, "bound": bound.round(4).tolist()}
+    if not a.paper_settings:
+        scene["config"] = CPU_CONFIG
     with open(os.path.join(a.out, "scene.json"), "w") as f:
         json.dump(scene, f, indent=1)
     write_ply(os.path.join(a.out, "mesh_gt.ply"), *gt_mesh(obj, bound))
