@@ -115,11 +115,10 @@ class Config:
 # %% ---- Preliminaries: poses and rays ----
 def hat(xi):
     """se(3) twist (..., 6) = (rho, phi) -> 4x4 matrix [[phi^, rho], [0, 0]]."""
-    T = xi.new_zeros(*xi.shape[:-1], 4, 4)
-    T[..., 2, 1], T[..., 0, 2], T[..., 1, 0] = xi[..., 3], xi[..., 4], xi[..., 5]
-    T[..., 1, 2], T[..., 2, 0], T[..., 0, 1] = -xi[..., 3], -xi[..., 4], -xi[..., 5]
-    T[..., :3, 3] = xi[..., :3]
-    return T
+    x, y, z, a, b, c = xi.unbind(-1)
+    o = torch.zeros_like(a)
+    rows = [[o, -c, b, x], [c, o, -a, y], [-b, a, o, z], [o, o, o, o]]
+    return torch.stack([torch.stack(row, -1) for row in rows], -2)  # (..., 4, 4)
 
 def se3_exp(xi):
     """Exponential map of se(3): a pose increment applied on the right, T = T0 exp(xi)."""
@@ -200,16 +199,17 @@ def trilinear_stacked(grid, t, align_corners, split):
     stacked into one (D H, W) image (a view), two bilinear lookups blended along z. Points go in
     `split` batches, run on parallel threads: a fixed split, not the thread count, keeps the
     lookup's float sums the same on any machine."""
-    _, C, D, H, W = grid.shape
-    n = t.new_tensor([W, H, D])  # CPU only: no host-to-device copy
+    _, C, n_z, n_y, n_x = grid.shape  # (N, C, D, H, W)
+    n = t.new_tensor([n_x, n_y, n_z])  # CPU only: no host-to-device copy
     pos = t * (n - 1) if align_corners else (t * n - 0.5).clamp(torch.zeros_like(n), n - 1)
     x, y, z = pos.unbind(-1)  # (P,) each, in cells; border padding where a lookup can need it
-    z0 = z.detach().floor().clamp(max=D - 2)  # the slice below each point (P,)
-    rows = torch.stack([z0, z0 + 1]) * H + y  # (2, P) in the stacked image
-    xy = torch.stack([x.expand_as(rows) * (2 / (W - 1)) - 1, rows * (2 / (D * H - 1)) - 1], -1)
+    z0 = z.detach().floor().clamp(max=n_z - 2)  # the slice below each point (P,)
+    rows = torch.stack([z0, z0 + 1]) * n_y + y  # (2, P) in the stacked image
+    xy = torch.stack([x.expand_as(rows) * (2 / (n_x - 1)) - 1,
+                      rows * (2 / (n_z * n_y - 1)) - 1], -1)  # (2, P, 2) in grid_sample's units
     P = len(t)  # padded to a multiple of split
     xy = nnf.pad(xy, (0, 0, 0, -P % split)).view(2, split, -1, 2).transpose(0, 1)  # (m, 2, P/m, 2)
-    image = grid.view(1, C, D * H, W).expand(split, -1, -1, -1)  # a view: no copy
+    image = grid.view(1, C, n_z * n_y, n_x).expand(split, -1, -1, -1)  # a view: no copy
     v = nnf.grid_sample(image, xy, align_corners=True)  # (m, C, 2, P / m)
     v0, v1 = v.permute(2, 1, 0, 3).reshape(2, C, -1)[:, :, :P].unbind()  # (C, P) each
     return torch.lerp(v0, v1, z - z0).t()  # (P, C)
@@ -267,7 +267,7 @@ class SceneModel(nn.Module):
     def sdf_and_features(self, x):
         """s(x) (P,) and the appearance features f_a(x) (P, C), one lookup when grids are shared."""
         f_g = self.geo(x)
-        return self.geo_decoder(f_g)[:, 0], f_g if self.app is self.geo else self.app(x)
+        return self.geo_decoder(f_g)[:, 0], f_g if self.app is self.geo else self.app(x)  # Eq. (1)
 
 def sdf_to_weights(sdf, beta):
     """TSDF to density and rendering weights, Eq. (2)-(3): (R, S) -> (R, S)."""
@@ -435,7 +435,7 @@ def select_window(overlap, size):
     ranked = torch.argsort(rest, descending=True, stable=True)[:max(size - 2, 0)]
     return sorted(ranked[rest[ranked] > 0].tolist()) + [len(overlap) - 1]
 
-def map_window(model, cfg, K, frames, iters, n_fixed, gen):
+def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     """Optimise the map and the poses of the window's Keyframes (oldest first, the first n_fixed
     held) on map_pixels rays split evenly over them -> poses (B, 4, 4), the last loss."""
     colours, depths, c2w = (torch.stack([getattr(f, k) for f in frames]) for k in
@@ -475,16 +475,16 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
         depth = (frame.depth.int() & 0xFFFF).float() / frame.depth_scale
         uv = sample_pixels((depth > 0)[None], cfg.covis_pixels, frame.valid_frac, gen)[0]
         rays_o, rays_d = pixel_rays(uv.float(), K, frame.c2w.expand(len(uv), 4, 4))
-        D = depth[uv[:, 1], uv[:, 0], None]  # (P, 1)
-        z = torch.lerp(cfg.covis_near * D, D + cfg.covis_behind, torch.linspace(  # (P, points)
-            0, 1, cfg.covis_points, device=D.device))
+        d_m = depth[uv[:, 1], uv[:, 0], None]  # measured (P, 1)
+        z = torch.lerp(cfg.covis_near * d_m, d_m + cfg.covis_behind, torch.linspace(  # (P, points)
+            0, 1, cfg.covis_points, device=d_m.device))
         pts = (rays_o[:, None] + z[..., None] * rays_d[:, None]).reshape(-1, 3)
         overlap = covisibility(pts, torch.stack([kf.c2w for kf in keyframes]), K, *depth.shape,
                                cfg.covis_margin)
         window, iters = select_window(overlap, cfg.map_window), cfg.map_iters
         n_fixed = 1 if len(keyframes) > cfg.joint_after else len(window) + 1
     frames = [keyframes[k] for k in window] + [frame]
-    poses, loss = map_window(model, cfg, K, frames, iters, n_fixed, gen)
+    poses, loss = map_window(model, cfg, K, frames, gen, iters=iters, n_fixed=n_fixed)
     for f, pose in zip(frames, poses):
         f.c2w = pose
     keyframes.append(frame)
@@ -492,7 +492,7 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
 
 
 # %% ---- The SLAM loop (paper Sec. 3.3) ----
-def slam(model, cfg, K, frames, n_frames, T0, depth_scale, gen):
+def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
     """Track every frame (colour (H, W, 3), depth (H, W) from `frames`) from its constant-
     velocity guess, and map every map_every-th (and the last) over a co-visible window, keeping
     it as a keyframe. Frame 0 takes pose T0, the map's origin. Yields, a frame at a time, its
@@ -778,14 +778,6 @@ def trajectory_picture(est_t, gt_t, size=480):
                                  "orange: estimate, aligned)", fill=(255, 255, 255))
     return np.asarray(picture)
 
-def load_map(path):
-    """Rebuild (model, cfg, poses (N, 4, 4)) from a run's map.pt, on the CPU, ready to render."""
-    d = torch.load(path, map_location="cpu", weights_only=True)
-    cfg = as_config(json.loads(d["config"]))
-    model = SceneModel(cfg, d["state"]["geo.bound"].numpy())
-    model.load_state_dict(d["state"])
-    return model, cfg, d["poses"].numpy()
-
 def reconstruct(cfg, scene, ids, model, est, out_dir, gt_mesh=None):
     """After the run: the culled mesh.ply with accuracy / completion, depth L1 and PSNR of input
     views re-rendered at their estimated poses, pictures, and map.pt. Returns the metrics."""
@@ -848,8 +840,9 @@ def run(cfg, scene, out_dir, log=print):
     est, spent, iters, start = [], np.zeros(2), np.zeros(2), time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "traj_est.txt"), "w") as traj:
-        for n, (T, track_loss, map_loss, track_s, map_s) in enumerate(slam(
-                model, cfg, scene.K, frames, len(ids), T0, scene.depth_scale, gen)):
+        steps = slam(model, cfg, scene.K, frames, T0, gen, n_frames=len(ids),
+                     depth_scale=scene.depth_scale)
+        for n, (T, track_loss, map_loss, track_s, map_s) in enumerate(steps):
             est.append(T.cpu().double().numpy())
             traj.write(tum_line(scene.timestamps[ids[n]], est[-1]) + "\n")
             traj.flush()  # an interrupted run keeps what it did
@@ -907,6 +900,14 @@ def as_config(values, source="config"):
     need(len(cfg.basis_dims) == len(cfg.basis_resos) == len(cfg.freq_bands),
          f"{source}: basis_dims, basis_resos and freq_bands: one value a level")
     return cfg
+
+def load_map(path):
+    """Rebuild (model, cfg, poses (N, 4, 4)) from a run's map.pt, on the CPU, ready to render."""
+    d = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = as_config(json.loads(d["config"]))
+    model = SceneModel(cfg, d["state"]["geo.bound"].numpy())
+    model.load_state_dict(d["state"])
+    return model, cfg, d["poses"].numpy()
 
 def main(argv=None):
     args = vars(build_parser().parse_args(argv))

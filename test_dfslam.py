@@ -331,6 +331,10 @@ def test_sample_masks_partition_the_samples():
                                 False]
     total = front.int() + center.int() + tail.int() + back.int()
     assert (total == 1).all()  # every sample in exactly one band
+    # on the edges (exact in binary): |z - D| = band tr is tail (strict, as the authors), = tr too
+    edge = torch.tensor([[1 - 0.03125, 1 + 0.03125, 1 - 0.0625, 1 + 0.0625]])
+    front, center, tail = dfslam.sample_masks(edge, D, tr=0.0625, centre_band=0.5)
+    assert tail.all() and not center.any() and not front.any()
 
 
 def test_loss_terms_match_per_ray_loops():
@@ -571,8 +575,8 @@ def test_ply_write_read_round_trip_and_other_binary_layouts(tmp_path):
     v, f, c = dfslam.read_ply(tmp_path / "m.ply")
     assert (v == verts).all() and (f == faces).all() and (c == colours).all()
     # another writer's layout: double positions, float normals, uchar rgba, uint indices
-    vd = np.zeros(3, [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("nx", "<f4"), ("ny", "<f4"),
-                      ("nz", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")])
+    vd = np.zeros(3, [*((a, "<f8") for a in "xyz"), *((a, "<f4") for a in ("nx", "ny", "nz")),
+                      *((a, "u1") for a in ("red", "green", "blue", "alpha"))])
     vd["x"], vd["y"], vd["red"] = [0, 1, 0], [0, 0, 2], [10, 20, 30]
     fd = np.zeros(1, [("n", "u1"), ("i", "<u4", 3)])
     fd["n"], fd["i"] = 3, [0, 1, 2]
@@ -705,25 +709,29 @@ def test_make_tiny_regenerates_the_bundled_scene(tmp_path):
 # ---- long sequences: poses stay on SE(3); compact keyframes; pixel draws ------------------------
 def pose_step(T, rng):
     """One frame's pose update as the loop makes it: T exp(xi) for a small random xi, in float32."""
-    xi = torch.tensor(rng.normal(size=6) * [0.01, 0.01, 0.01, 0.01, 0.01, 0.01], dtype=torch.float32)
+    xi = torch.tensor(rng.normal(size=6) * 0.01, dtype=torch.float32)  # ~1 cm, ~0.6 degrees
     return T @ dfslam.se3_exp(xi)
 
 
 def test_a_3000_frame_chain_of_pose_updates_stays_orthonormal():
-    """Eq. (12) and an increment per frame, 3000 times in float32: without re-projection onto
-    SO(3) the rotation's error compounds (the same chain without it drifts far past 1e-6)."""
-    rng = np.random.default_rng(0)
-    start = [torch.eye(4), pose_step(torch.eye(4), rng)]
-    for project in (True, False):
-        poses = list(start)
+    """3000 frames in float32, as the loop chains them: Eq. (12), then tracking's increment and
+    re-projection (as track returns it), or Eq. (12) alone (frames without depth). Without
+    re-projection the rotation's error compounds: the same chains drift far past 1e-6."""
+    def chain(tracked, project):
+        rng = np.random.default_rng(0)
+        poses = [torch.eye(4), pose_step(torch.eye(4), rng)]
         for _ in range(3000):
             T = dfslam.const_velocity(poses[-1], poses[-2]) if project else \
                 poses[-1] @ torch.linalg.inv(poses[-2]) @ poses[-1]
-            T = pose_step(T, rng)
-            poses.append(dfslam.orthonormalize(T) if project else T)
+            if tracked:
+                T = pose_step(T, rng)
+                T = dfslam.orthonormalize(T) if project else T
+            poses.append(T)
         R = poses[-1][:3, :3].double()
-        err = (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max().item()
-        assert (err < 1e-6) if project else (err > 1e-4), (project, err)
+        return (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max().item()
+    for tracked in (True, False):
+        assert chain(tracked, project=True) < 1e-6
+        assert chain(tracked, project=False) > 1e-4
 
 
 def test_track_and_map_window_return_poses_on_se3(tiny_model):
@@ -735,7 +743,7 @@ def test_track_and_map_window_return_poses_on_se3(tiny_model):
     cfg = dataclasses.replace(cfg, track_iters=2, map_iters=2)
     T, _ = dfslam.track(model, cfg, scene.K, colour, depth, bent, g)
     frames = [dfslam.make_keyframe(colour, depth, bent, scene.depth_scale) for _ in range(2)]
-    poses, _ = dfslam.map_window(model, cfg, scene.K, frames, 2, 1, g)
+    poses, _ = dfslam.map_window(model, cfg, scene.K, frames, g, iters=2, n_fixed=1)
     for R in (T[:3, :3], *poses[:, :3, :3]):
         assert (R.T @ R - torch.eye(3)).abs().max() < 1e-6 and abs(torch.det(R) - 1) < 1e-6
 
@@ -863,8 +871,8 @@ def test_loss_weights_are_the_authors_and_each_phase_uses_its_own(tiny_model, mo
     colour, depth = dfslam.read_frame(scene, 2)
     T, g = torch.tensor(scene.poses[2], dtype=torch.float32), torch.Generator().manual_seed(0)
     dfslam.track(model, cfg, scene.K, colour, depth, T, g)
-    dfslam.map_window(model, cfg, scene.K, [dfslam.make_keyframe(colour, depth, T, 6553.5)], 1,
-                      1, g)
+    dfslam.map_window(model, cfg, scene.K, [dfslam.make_keyframe(colour, depth, T, 6553.5)], g,
+                      iters=1, n_fixed=1)
     assert seen == [cfg.track_weights, cfg.map_weights]
 
 
@@ -881,10 +889,11 @@ def test_the_loop_initialises_each_frame_by_constant_velocity(monkeypatch):
         starts.append(T_init)
         return truth[len(starts)], 0.0
     monkeypatch.setattr(dfslam, "track", fake_track)
-    monkeypatch.setattr(dfslam, "map_keyframe", lambda model, cfg, K, kfs, frame, gen: (frame.c2w, 0.0))
+    monkeypatch.setattr(dfslam, "map_keyframe",
+                        lambda model, cfg, K, keyframes, frame, gen: (frame.c2w, 0.0))
     frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 6
-    steps = list(dfslam.slam(None, small_cfg(), (8.0, 8.0, 3.5, 3.5), frames, 6, truth[0], 1000.0,
-                             None))
+    steps = list(dfslam.slam(None, small_cfg(), (8.0, 8.0, 3.5, 3.5), frames, truth[0], None,
+                             n_frames=6, depth_scale=1000.0))
     torch.testing.assert_close(starts[0], truth[0])  # frame 1: no velocity yet
     for k in range(2, 6):
         torch.testing.assert_close(starts[k - 1], truth[k], atol=1e-5, rtol=0)
@@ -905,27 +914,31 @@ def test_a_frame_with_depth_only_in_the_tracking_border_keeps_its_guess_and_edge
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model):
-    scene, cfg, model = tiny_model
+def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model, monkeypatch):
+    """Every step of an iteration (pose, pixel draw, loss, backward, Adam) under CUDA's sync
+    check, which raises on any host synchronisation; the once-a-frame .item() stays outside."""
+    scene, cfg, _ = tiny_model
     model = dfslam.SceneModel(cfg, scene.bound).cuda()
     colour, depth = (t.cuda() for t in dfslam.read_frame(scene, 2))
     T, g = torch.tensor(scene.poses[2], dtype=torch.float32).cuda(), torch.Generator("cuda")
     kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
-    one = dataclasses.replace(cfg, track_iters=1)
-    dfslam.track(model, one, scene.K, colour, depth, T, g)  # warm-up
-    frame_loss = dfslam.frame_loss
-    def strict(*args, **kwargs):  # an iteration's work, under the sync check
-        torch.cuda.set_sync_debug_mode("error")
-        try:
-            return frame_loss(*args, **kwargs)
-        finally:
-            torch.cuda.set_sync_debug_mode("default")
-    dfslam.frame_loss = strict
-    try:
-        dfslam.track(model, one, scene.K, colour, depth, T, g)
-        dfslam.map_window(model, one, scene.K, [kf, kf], 1, 1, g)
-    finally:
-        dfslam.frame_loss = frame_loss
+    one = dataclasses.replace(cfg, track_iters=2, map_iters=2)
+    dfslam.track(model, one, scene.K, colour, depth, T, g)  # warm-up: kernels, caches
+
+    def strict(fn):
+        def checked(*args, **kwargs):
+            torch.cuda.set_sync_debug_mode("error")
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+        return checked
+    for name in ("frame_loss", "sample_pixels", "se3_exp"):
+        monkeypatch.setattr(dfslam, name, strict(getattr(dfslam, name)))
+    monkeypatch.setattr(torch.Tensor, "backward", strict(torch.Tensor.backward))
+    monkeypatch.setattr(torch.optim.Adam, "step", strict(torch.optim.Adam.step))
+    dfslam.track(model, one, scene.K, colour, depth, T, g)
+    dfslam.map_window(model, one, scene.K, [kf, kf], g, iters=2, n_fixed=1)
 
 
 def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
@@ -954,7 +967,8 @@ def tiny_model():
     colour, depth = dfslam.read_frame(scene, 0)
     kf = dfslam.make_keyframe(colour, depth, torch.tensor(scene.poses[0], dtype=torch.float32),
                               scene.depth_scale)
-    dfslam.map_window(model, cfg, scene.K, [kf], 40, 1, torch.Generator().manual_seed(0))
+    dfslam.map_window(model, cfg, scene.K, [kf], torch.Generator().manual_seed(0), iters=40,
+                      n_fixed=1)
     return scene, cfg, model
 
 
@@ -1169,7 +1183,8 @@ def test_tum_association_with_jittered_stamps_missing_depth_and_missing_poses(tm
         if i == 16:
             assert np.isnan(scene.poses[k]).all()
         else:
-            nearest = min((j for j in range(20) if j not in poses_dropped), key=lambda j: abs(j - i))
+            posed = [j for j in range(20) if j not in poses_dropped]
+            nearest = min(posed, key=lambda j: abs(j - i))
             assert np.allclose(scene.poses[k], truth[nearest][2], atol=1e-8)  # scalar-last read
     _, depth = dfslam.read_frame(scene, kept.index(3))
     assert torch.allclose(depth.double(), torch.tensor(truth[2][1]), atol=1e-4)  # frame 2's
@@ -1277,3 +1292,95 @@ def test_converters_exit_2_with_one_line_on_bad_input(tmp_path, capsys, script, 
     assert module.run_main(module.convert, [str(src), str(dst)]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_map_window_draws_each_frames_own_measurements(tiny_model, monkeypatch):
+    """What map_window hands the loss for each ray is that frame's colour and depth at that
+    pixel, decoded from the keyframe's 8- and 16-bit store (depth past 5 m included)."""
+    scene, cfg, model = tiny_model
+    seen, frame_loss = [], dfslam.frame_loss
+    monkeypatch.setattr(dfslam, "frame_loss", lambda model, cfg, K, uv, c2w, rgb_m, depth_m, *a,
+                        **kw: seen.append((uv, rgb_m, depth_m)) or frame_loss(
+                            model, cfg, K, uv, c2w, rgb_m, depth_m, *a, **kw))
+    frames = []
+    for i in (1, 2):
+        colour, depth = dfslam.read_frame(scene, i)
+        depth[:, :20] *= 3  # some depths beyond 32767 units (5 m at tiny's depth scale)
+        frames.append((colour, depth))
+    keyframes = [dfslam.make_keyframe(c, d, torch.eye(4), scene.depth_scale) for c, d in frames]
+    dfslam.map_window(model, dataclasses.replace(cfg, map_pixels=400), scene.K, keyframes,
+                      torch.Generator().manual_seed(0), iters=1, n_fixed=2)
+    uv, rgb_m, depth_m = seen[0]
+    assert (depth_m > 5).any()
+    for k, (colour, depth) in enumerate(frames):  # 200 rays a frame, in window order
+        u, v = uv[200 * k:200 * (k + 1)].unbind(-1)
+        torch.testing.assert_close(rgb_m[200 * k:200 * (k + 1)], colour[v, u])
+        torch.testing.assert_close(depth_m[200 * k:200 * (k + 1)], depth[v, u])
+
+
+def test_covisibility_points_span_the_authors_depth_range(tiny_model, monkeypatch):
+    """map_keyframe measures overlap with 8 points along each ray, from 0.8 D to D + 0.5 m."""
+    scene, cfg, model = tiny_model
+    seen, covisibility = [], dfslam.covisibility
+    monkeypatch.setattr(dfslam, "covisibility", lambda points, *a: seen.append(points) or
+                        covisibility(points, *a))
+    monkeypatch.setattr(dfslam, "map_window", lambda model, cfg, K, frames, *a, **kw: (
+        torch.stack([f.c2w for f in frames]), 0.0))
+    colour, depth = dfslam.read_frame(scene, 3)
+    c2w = yawed(20, [0.1, 0.2, 1.0])
+    keyframes = [dfslam.make_keyframe(colour, depth, torch.eye(4), scene.depth_scale)]
+    dfslam.map_keyframe(model, cfg, scene.K, keyframes,
+                        dfslam.make_keyframe(colour, depth, c2w, scene.depth_scale),
+                        torch.Generator().manual_seed(0))
+    z = ((seen[0] - c2w[:3, 3]) @ c2w[:3, :3])[:, 2].view(cfg.covis_pixels, cfg.covis_points)
+    D = z[:, 0] / 0.8  # each ray's measured depth
+    assert torch.isclose(D[:, None], depth.flatten()[None], atol=1e-4).any(1).all()  # measured
+    torch.testing.assert_close(z[:, -1], D + 0.5)
+    torch.testing.assert_close(z.diff(dim=1), ((D * 0.2 + 0.5) / 7)[:, None].expand(-1, 7))
+    assert (D > 0).all() and len(keyframes) == 2
+
+
+def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, monkeypatch):
+    """Adam's first step moves every parameter by its learning rate, so the second iteration's
+    pose is T exp(xi) with |rho_k| = lr_trans and |phi_k| = lr_rot: in tracking and in mapping."""
+    scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, track_iters=2, map_iters=2, track_lr_trans=0.003,
+                              track_lr_rot=0.007, map_lr_trans=0.004, map_lr_rot=0.009)
+    seen, frame_loss = [], dfslam.frame_loss
+    monkeypatch.setattr(dfslam, "frame_loss", lambda model, cfg, K, uv, c2w, *a, **kw:
+                        seen.append(c2w.detach()) or frame_loss(model, cfg, K, uv, c2w, *a, **kw))
+    colour, depth = dfslam.read_frame(scene, 2)
+    T, g = torch.tensor(scene.poses[2], dtype=torch.float32), torch.Generator().manual_seed(0)
+
+    def increment(T1):  # xi = (rho, phi) of T^-1 T1, to first order in phi
+        D = torch.linalg.inv(T).double() @ T1.double()
+        R = D[:3, :3]
+        phi = torch.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+        return D[:3, 3] - 0.5 * torch.linalg.cross(phi, D[:3, 3]), phi
+    dfslam.track(model, cfg, scene.K, colour, depth, T, g)
+    rho, phi = increment(seen[1][0])
+    assert np.allclose(rho.abs(), 0.003, rtol=0.05) and np.allclose(phi.abs(), 0.007, rtol=0.05)
+    seen.clear()
+    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
+    dfslam.map_window(model, cfg, scene.K, [kf, kf], g, iters=2, n_fixed=1)
+    rho, phi = increment(seen[1][cfg.map_pixels // 2])  # the second (free) frame's first ray
+    assert np.allclose(rho.abs(), 0.004, rtol=0.05) and np.allclose(phi.abs(), 0.009, rtol=0.05)
+    torch.testing.assert_close(seen[1][0], T)  # the first frame is held
+
+
+def test_tracking_draws_pixels_clear_of_its_border_and_frame_0_keeps_its_pose(tiny_model,
+                                                                              monkeypatch):
+    scene, cfg, model = tiny_model
+    seen, frame_loss = [], dfslam.frame_loss
+    monkeypatch.setattr(dfslam, "frame_loss", lambda model, cfg, K, uv, *a, **kw:
+                        seen.append(uv) or frame_loss(model, cfg, K, uv, *a, **kw))
+    colour, depth = dfslam.read_frame(scene, 2)
+    T, g = torch.tensor(scene.poses[2], dtype=torch.float32), torch.Generator().manual_seed(0)
+    dfslam.track(model, dataclasses.replace(cfg, track_edge=12, track_iters=3), scene.K, colour,
+                 depth, T, g)
+    u, v = torch.cat(seen).unbind(-1)
+    assert u.min() >= 12 and u.max() < scene.W - 12 and v.min() >= 12 and v.max() < scene.H - 12
+    first = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)  # the map's origin
+    pose, _ = dfslam.map_keyframe(model, dataclasses.replace(cfg, map_iters_first=3), scene.K, [],
+                                  first, g)
+    torch.testing.assert_close(pose, T, atol=1e-6, rtol=0)  # mapped, never moved

@@ -35,7 +35,8 @@ CAMERA = dict(H=480, W=640, fx=577.590698, fy=578.729797, cx=318.905426, cy=242.
 CONFIG = dict(track_iters=15, map_iters=30, n_strat=48, detach_color_weights=False,
               track_lr_trans=0.0005, track_lr_rot=0.005, crop_edge=10, mesh_voxel=0.02)
 PER_SCENE = {  # authors' per-scene configs: SDF-centre weight, and what else differs
-    "scene0000": dict(sdf_centre=250.0, tr=0.04), "scene0059": dict(sdf_centre=250.0, map_tail=50.0),
+    "scene0000": dict(sdf_centre=250.0, tr=0.04),
+    "scene0059": dict(sdf_centre=250.0, map_tail=50.0),
     "scene0106": dict(sdf_centre=200.0), "scene0169": dict(sdf_centre=200.0),
     "scene0181": dict(sdf_centre=500.0), "scene0207": dict(sdf_centre=500.0)}
 

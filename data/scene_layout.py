@@ -44,7 +44,8 @@ def write_frame(dst, k, colour_file, depth_file, colour=None):
     is; the depth file copied as it is (its uint16 units are the scene's depth_scale)."""
     res = os.path.join(dst, "results")
     if colour is None:
-        shutil.copyfile(colour_file, os.path.join(res, f"frame{k:06d}{os.path.splitext(colour_file)[1]}"))
+        ext = os.path.splitext(colour_file)[1]
+        shutil.copyfile(colour_file, os.path.join(res, f"frame{k:06d}{ext}"))
     else:
         iio.imwrite(os.path.join(res, f"frame{k:06d}.png"), colour)
     shutil.copyfile(depth_file, os.path.join(res, f"depth{k:06d}.png"))
