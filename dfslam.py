@@ -879,7 +879,8 @@ def build_parser():
     for f in dataclasses.fields(Config):
         d = f.default
         kw = ({"type": boolean} if isinstance(d, bool) else {"type": type(d)} if not isinstance(
-            d, tuple) else {"type": type(d[0]), "nargs": len(d) if isinstance(d, Losses) else "+"})
+            d, tuple) else {"type": float, "nargs": 5, "metavar": d._fields} if isinstance(
+            d, Losses) else {"type": type(d[0]), "nargs": "+"})
         ap.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=argparse.SUPPRESS,
                         help=f"{notes.get(f.name, '')} [default {d}]", **kw)
     return ap
