@@ -560,9 +560,9 @@ def load_scene(path):
     depth, n = sorted(glob.glob(file("results/depth*.png"))), len(colour)
     need(n and n == len(depth), f"{file('results')}: {n} colour and {len(depth)} depth frames")
     poses = read_table(file("traj.txt")) if os.path.exists(file("traj.txt")) else None
-    need(poses is None or (poses.shape[1] == 16 and len(poses) >= n), f"{file('traj.txt')}: "
-         f"{len(poses)} lines of {poses.shape[1]} numbers for {n} frames (want 16 a line)"
-         if poses is not None else "")
+    if poses is not None:  # a row of nan: that frame's pose is unknown
+        need(poses.shape[1] == 16 and len(poses) >= n, f"{file('traj.txt')}: {len(poses)} lines "
+             f"of {poses.shape[1]} numbers for {n} frames (want 16 a line)")
     stamps = (list(read_table(file("timestamps.txt"), str)[:n, 0])
               if os.path.exists(file("timestamps.txt")) else list(range(n)))
     need(len(stamps) == n, f"{file('timestamps.txt')}: {len(stamps)} lines for {n} frames")
@@ -611,7 +611,8 @@ def prepare_scene(scene, cfg, log=print):
         log(f"{name}: no bound given; estimated {scene.bound.tolist()} from the first frame's "
             f"depth + {cfg.bound_margin} m (set 'bound' in scene.json to pin it)")
     need(((scene.bound[:, 0] < T0[:3, 3]) & (T0[:3, 3] < scene.bound[:, 1])).all(), f"{name}: "
-         f"the bound {scene.bound.tolist()} does not contain the first camera at {T0[:3, 3]}")
+         f"the bound {scene.bound.tolist()} does not contain the first camera at "
+         f"{T0[:3, 3].round(3).tolist()}")
     return scene
 
 def read_frame(scene, i):
@@ -833,7 +834,8 @@ def run(cfg, scene, out_dir, log=print):
     gen = torch.Generator(device).manual_seed(cfg.seed)
     model = SceneModel(cfg, scene.bound).to(device)
     n_params = sum(p.numel() for p in model.parameters())
-    log(f"{scene.name}: {len(ids)} frames, {scene.W}x{scene.H}, {device}, {n_params:,} parameters")
+    log(f"{scene.name}: {len(ids)} frames, {scene.W}x{scene.H}, {device}, {n_params:,} parameters;"
+        f" frame 1 is mapped {cfg.map_iters_first} iterations first")
     gt = None if scene.poses is None else scene.poses[ids]
     T0 = torch.tensor(np.eye(4) if gt is None else gt[0], dtype=torch.float32, device=device)
     frames = ((c.to(device), d.to(device)) for c, d in (read_frame(scene, i) for i in ids))
