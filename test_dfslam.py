@@ -1384,3 +1384,22 @@ def test_tracking_draws_pixels_clear_of_its_border_and_frame_0_keeps_its_pose(ti
     pose, _ = dfslam.map_keyframe(model, dataclasses.replace(cfg, map_iters_first=3), scene.K, [],
                                   first, g)
     torch.testing.assert_close(pose, T, atol=1e-6, rtol=0)  # mapped, never moved
+
+
+def test_make_tiny_makes_harder_rooms(tmp_path):
+    """--speed scales the motion a frame, --objects adds small objects the SDF sees, --photo
+    textures the room with photographs (for rooms harder than data/tiny)."""
+    import imageio.v3 as iio
+    make_tiny = data_script("make_tiny")
+    step = lambda poses: np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert np.allclose(step(make_tiny.trajectory(5, 2.0)) / step(make_tiny.trajectory(10)[::2]),
+                       1, atol=0.02)  # twice as fast: every other frame of the slow walk
+    rng = np.random.default_rng(0)
+    obj = {**make_tiny.make_objects(rng), "extra": make_tiny.extra_objects(rng, 3)}
+    centres = np.array([c for _, c, _ in obj["extra"]])
+    assert make_tiny.part_sdfs(centres, obj).argmin(-1).tolist() == [5, 6, 7]
+    for flags, out in (([], "plain"), (["--photo", "--objects", "4"], "hard")):
+        make_tiny.main(["--out", str(tmp_path / out), "--frames", "1", "--width", "32",
+                        "--height", "24", "--gt-voxel", "0.1", *flags])
+    plain, hard = (iio.imread(tmp_path / d / "results" / "frame000000.png") for d in ("plain", "hard"))
+    assert plain.shape == hard.shape == (24, 32, 3) and np.abs(plain - hard.astype(int)).mean() > 10

@@ -17,6 +17,8 @@ mesh_gt.ply (marching cubes of the analytic SDF, binary PLY).
     python data/make_tiny.py --out /tmp/room --seed 3 --width 320 --height 240 --frames 60
     python data/make_tiny.py --width 1200 --height 680 --frames 20 --ss 1 --paper-settings \
         --out data/room0_synth                     # Replica's frame size, the paper's settings
+    python data/make_tiny.py --width 320 --height 240 --frames 60 --photo --objects 13 \
+        --speed 1.2 --seed 1 --out /tmp/hard1      # harder: photographs, clutter, faster camera
 
 Deterministic: the same arguments give byte-identical files. Uses numpy and scikit-image only.
 """
@@ -67,7 +69,39 @@ def part_sdfs(p, obj):
     cyl = np.minimum(d.max(-1), 0) + np.linalg.norm(np.maximum(d, 0), axis=-1)
     sphere = np.linalg.norm(p - obj["sphere"]["c"], axis=-1) - obj["sphere"]["r"]
     room = np.minimum(p - ROOM_MIN, ROOM_MAX - p).min(-1)
-    return np.stack([room, sphere, box, torus, cyl], -1)          # (N, 5)
+    extra = [np.linalg.norm(p - c, axis=-1) - r if kind == "sphere" else
+             np.linalg.norm(np.maximum(np.abs(p - c) - r, 0), axis=-1)
+             + np.minimum((np.abs(p - c) - r).max(-1), 0) for kind, c, r in obj.get("extra", [])]
+    return np.stack([room, sphere, box, torus, cyl, *extra], -1)  # (N, 5 + extra objects)
+
+
+def extra_objects(rng, n):
+    """n small spheres and cubes (3-9 cm half-size) on the floor, away from the walls."""
+    objects = []
+    for k in range(n):
+        r = rng.uniform(0.03, 0.09)
+        c = np.array([rng.uniform(-1.3, 1.4), rng.uniform(-1.0, 1.0), r])
+        objects.append(("sphere" if k % 2 else "cube", c, r))
+    return objects
+
+
+PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry",
+          "hubble_deep_field", "colorwheel", "retina")  # scikit-image's bundled photographs
+
+
+def photo_albedo(p, part, n, photos, tile=0.8):
+    """Each part textured with a photograph, projected along the normal's main axis, one image
+    every `tile` metres (wrapped, bilinear)."""
+    from scipy.ndimage import map_coordinates
+    axis = np.abs(n).argmax(-1)
+    uv = np.stack([np.where(axis == 0, p[:, 1], p[:, 0]), np.where(axis == 2, p[:, 1], p[:, 2])], -1)
+    col = np.zeros_like(p)
+    for k in np.unique(part):
+        img, m = photos[k % len(photos)], part == k
+        rows, cols = (uv[m, 1] / tile % 1) * img.shape[0], (uv[m, 0] / tile % 1) * img.shape[1]
+        col[m] = np.stack([map_coordinates(img[..., c], [rows, cols], order=1, mode="grid-wrap")
+                           for c in range(3)], -1)
+    return col
 
 
 def scene_sdf(p, obj):
@@ -90,7 +124,7 @@ def value_noise(p, table, freq):
     return out
 
 
-def albedo(p, part, n, tables):
+def albedo(p, part, n, tables, obj=None):
     """Procedural colour (N, 3) in [0, 1] of surface points p, by part and surface normal n."""
     fbm = lambda q, f: (value_noise(q, tables[0], f) + 0.5 * value_noise(q, tables[1], 2 * f)) / 1.5
     nz = fbm(p, 2.5)[:, None]
@@ -117,6 +151,11 @@ def albedo(p, part, n, tables):
     ang = np.arctan2(p[:, 1], p[:, 0])[:, None]
     col = np.where((part == 4)[:, None], pal(np.array([.1, .3, .6]), np.array([.9, .9, .95]),
                                              0.5 + 0.5 * np.sin(12 * ang + 3 * nz)), col)
+    hue = (part[:, None] * 0.618 + np.array([0, 1 / 3, 2 / 3])) % 1  # a colour per small object
+    col = np.where((part >= 5)[:, None], (0.5 + 0.45 * np.cos(2 * np.pi * hue)) * (0.6 + 0.4 * nz),
+                   col)
+    if obj is not None and obj.get("photos"):
+        col = photo_albedo(p, part, n, obj["photos"])
     return col
 
 
@@ -137,9 +176,9 @@ def look(yaw, pitch, roll):
     return np.stack([c * r + s * d, -s * r + c * d, f], 1)
 
 
-def trajectory(n):
-    """A smooth walk, about 2 cm and 1 degree a frame, swaying and bobbing, inside the room."""
-    i = np.arange(n, dtype=float)
+def trajectory(n, speed=1.0):
+    """A smooth walk, about 2 cm and 1 degree a frame (times speed), swaying and bobbing."""
+    i = np.arange(n, dtype=float) * speed
     pos = np.stack([-0.9 + 0.015 * i, 0.25 * np.sin(i / 14.0), 1.25 + 0.06 * np.sin(i / 9.0)], 1)
     yaw = np.deg2rad(25.0 - 1.0 * i + 4.0 * np.sin(i / 11.0))
     pitch = np.deg2rad(-18.0 + 5.0 * np.sin(i / 13.0))
@@ -187,7 +226,7 @@ def render(c2w, K, H, W, obj, tables, ss):
             part = part_sdfs(q, obj).argmin(-1)
             n = normals(q, obj)
             shade = 0.55 + 0.45 * np.abs(n @ light)
-            colour = colour + albedo(q, part, n, tables) * shade[:, None]
+            colour = colour + albedo(q, part, n, tables, obj) * shade[:, None]
     colour = colour / ss ** 2
     return colour.reshape(H, W, 3), depth.reshape(H, W)
 
@@ -205,11 +244,11 @@ def write_ply(path, verts, faces):
         f.write(face_rec.tobytes())
 
 
-def gt_mesh(obj, bound):
-    axes = [np.arange(lo, hi + 1e-9, MESH_VOXEL) for lo, hi in bound]
+def gt_mesh(obj, bound, voxel=MESH_VOXEL):
+    axes = [np.arange(lo, hi + 1e-9, voxel) for lo, hi in bound]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
     sdf = scene_sdf(grid.reshape(-1, 3), obj).reshape(grid.shape[:3])
-    verts, faces, _, _ = measure.marching_cubes(sdf, level=0.0, spacing=(MESH_VOXEL,) * 3)
+    verts, faces, _, _ = measure.marching_cubes(sdf, level=0.0, spacing=(voxel,) * 3)
     return verts + bound[:, 0], faces  # winding: normals point into free space (SDF > 0)
 
 
@@ -222,17 +261,25 @@ def main(argv=None):
     ap.add_argument("--height", type=int, default=72)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--ss", type=int, default=2, help="colour supersampling per axis")
+    ap.add_argument("--photo", action="store_true", help="photographic textures (scikit-image's)")
+    ap.add_argument("--objects", type=int, default=0, help="small objects added on the floor")
+    ap.add_argument("--speed", type=float, default=1.0, help="scale of the per-frame motion")
+    ap.add_argument("--gt-voxel", type=float, default=MESH_VOXEL, help="mesh_gt.ply spacing (m)")
     ap.add_argument("--paper-settings", action="store_true",
                     help="no 'config' in scene.json: dfslam.Config's defaults (the paper's) apply")
     a = ap.parse_args(argv)
     rng = np.random.default_rng(a.seed)
     obj = make_objects(rng)
     tables = [rng.random((32, 32, 32)) for _ in range(2)]
+    obj["extra"] = extra_objects(rng, a.objects)
+    if a.photo:
+        from skimage import data
+        obj["photos"] = [getattr(data, name)()[..., :3] / 255.0 for name in PHOTOS]
     H, W = a.height, a.width
     fx = fy = 0.75 * W                                             # ~67 degree horizontal view
     K = (fx, fy, (W - 1) / 2, (H - 1) / 2)                         # pixel centres at integers
     bound = np.stack([ROOM_MIN - BOUND_MARGIN, ROOM_MAX + BOUND_MARGIN], 1)
-    poses = trajectory(a.frames)
+    poses = trajectory(a.frames, a.speed)
     os.makedirs(os.path.join(a.out, "results"), exist_ok=True)
     for k, c2w in enumerate(poses):
         colour, depth = render(c2w, K, H, W, obj, tables, a.ss)
@@ -248,7 +295,7 @@ def main(argv=None):
         scene["config"] = CPU_CONFIG
     with open(os.path.join(a.out, "scene.json"), "w") as f:
         json.dump(scene, f, indent=1)
-    write_ply(os.path.join(a.out, "mesh_gt.ply"), *gt_mesh(obj, bound))
+    write_ply(os.path.join(a.out, "mesh_gt.ply"), *gt_mesh(obj, bound, a.gt_voxel))
     print(f"wrote {a.frames} frames of {W}x{H} to {a.out}")
 
 
