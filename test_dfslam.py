@@ -1401,5 +1401,6 @@ def test_make_tiny_makes_harder_rooms(tmp_path):
     for flags, out in (([], "plain"), (["--photo", "--objects", "4"], "hard")):
         make_tiny.main(["--out", str(tmp_path / out), "--frames", "1", "--width", "32",
                         "--height", "24", "--gt-voxel", "0.1", *flags])
-    plain, hard = (iio.imread(tmp_path / d / "results" / "frame000000.png") for d in ("plain", "hard"))
+    plain, hard = (iio.imread(tmp_path / d / "results" / "frame000000.png")
+                   for d in ("plain", "hard"))
     assert plain.shape == hard.shape == (24, 32, 3) and np.abs(plain - hard.astype(int)).mean() > 10

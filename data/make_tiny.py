@@ -94,7 +94,8 @@ def photo_albedo(p, part, n, photos, tile=0.8):
     every `tile` metres (wrapped, bilinear)."""
     from scipy.ndimage import map_coordinates
     axis = np.abs(n).argmax(-1)
-    uv = np.stack([np.where(axis == 0, p[:, 1], p[:, 0]), np.where(axis == 2, p[:, 1], p[:, 2])], -1)
+    uv = np.stack([np.where(axis == 0, p[:, 1], p[:, 0]),
+                   np.where(axis == 2, p[:, 1], p[:, 2])], -1)  # the two other coordinates
     col = np.zeros_like(p)
     for k in np.unique(part):
         img, m = photos[k % len(photos)], part == k
