@@ -1274,6 +1274,7 @@ def test_tiny_through_both_converters_gives_back_its_frames_camera_and_poses(tmp
 @pytest.mark.parametrize("script,setup,message", [
     ("prepare_tum", "missing", "no such folder"), ("prepare_tum", "no camera", "no camera"),
     ("prepare_tum", "no depth list", "depth.txt"), ("prepare_tum", "not empty", "not empty"),
+    ("prepare_tum", "missing depth image", "No such file"),
     ("prepare_scannet", "missing", "no such folder"),
     ("prepare_scannet", "count", "want as many of each")])
 def test_converters_exit_2_with_one_line_on_bad_input(tmp_path, capsys, script, setup, message):
@@ -1282,6 +1283,8 @@ def test_converters_exit_2_with_one_line_on_bad_input(tmp_path, capsys, script, 
         write_tum(src, 2, camera=setup != "no camera")
         if setup == "no depth list":
             (src / "depth.txt").unlink()
+        if setup == "missing depth image":
+            next((src / "depth").iterdir()).unlink()
         if setup == "not empty":
             dst.mkdir()
             (dst / "old.txt").write_text("x")

@@ -43,12 +43,15 @@ def write_frame(dst, k, colour_file, depth_file, colour=None):
     """Frame k: the colour array if given (written as PNG), else the colour file copied as it
     is; the depth file copied as it is (its uint16 units are the scene's depth_scale)."""
     res = os.path.join(dst, "results")
-    if colour is None:
-        ext = os.path.splitext(colour_file)[1]
-        shutil.copyfile(colour_file, os.path.join(res, f"frame{k:06d}{ext}"))
-    else:
-        iio.imwrite(os.path.join(res, f"frame{k:06d}.png"), colour)
-    shutil.copyfile(depth_file, os.path.join(res, f"depth{k:06d}.png"))
+    try:
+        if colour is None:
+            ext = os.path.splitext(colour_file)[1]
+            shutil.copyfile(colour_file, os.path.join(res, f"frame{k:06d}{ext}"))
+        else:
+            iio.imwrite(os.path.join(res, f"frame{k:06d}.png"), colour)
+        shutil.copyfile(depth_file, os.path.join(res, f"depth{k:06d}.png"))
+    except OSError as e:  # a file the lists name is missing or unreadable
+        raise BadInput(f"{e.filename}: {e.strerror}") from None
     print(f"\rconverted frame {k + 1}", end="", flush=True)
 
 
