@@ -71,6 +71,8 @@ class Config:
     # -- tracking (Sec. 3.3; learning rates and betas from the authors)
     track_pixels: int = 2000  # paper: R_t
     track_iters: int = 8  # paper (Replica)
+    warmup_frames: int = 3  # ours: frames 1-3 lack a tracked velocity prior; 0 = the paper
+    warmup_factor: int = 5  # ours: those frames take 5 x track_iters
     track_edge: int = 75  # authors: border (px of the input, before --downscale) not tracked
     track_lr_trans: float = 0.002  # authors' lr_T (m)
     track_lr_rot: float = 0.002  # authors' lr_R 0.001 on a quaternion ~ 0.002 rad
@@ -368,10 +370,16 @@ def const_velocity(T_prev, T_prev2):
     """Constant velocity, Eq. (12): T_i = T_{i-1} T_{i-2}^-1 T_{i-1}, kept on SE(3)."""
     return orthonormalize(T_prev @ torch.linalg.inv(T_prev2) @ T_prev)  # Eq. (12)
 
-def track(model, cfg, K, colour, depth, T_init, gen):
+def track_iters(cfg, n):
+    """Tracking iterations of frame n. Eq. (12) needs two earlier poses, so frame 1 starts from
+    frame 0's pose, and Adam's steps of about lr each cannot cover a 2-3 cm move in track_iters:
+    until the velocity prior rests on tracked motion, frames get warmup_factor x more."""
+    return cfg.track_iters * (cfg.warmup_factor if 1 <= n <= cfg.warmup_frames else 1)
+
+def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
     """Pose-only optimisation of one frame (H, W, 3), (H, W) on the frozen map, from T_init
-    (4, 4): the pose with the lowest loss seen (as the authors) and that loss, or (T_init, None)
-    when no valid depth lies clear of the border."""
+    (4, 4), for iters (default track_iters): the pose with the lowest loss seen (as the authors)
+    and that loss, or (T_init, None) when no valid depth lies clear of the border."""
     e, (H, W) = cfg.track_edge // cfg.downscale, depth.shape
     usable = depth > 0
     frac = usable[e:H - e, e:W - e].float().mean().item()  # once a frame, not per iteration
@@ -383,7 +391,7 @@ def track(model, cfg, K, colour, depth, T_init, gen):
                             {"params": [phi], "lr": cfg.track_lr_rot}], betas=cfg.track_betas)
     best_loss, best_T = torch.tensor(float("inf"), device=depth.device), T_init
     model.requires_grad_(False)  # the map is frozen: no gradients into grids or decoders
-    for _ in range(cfg.track_iters):
+    for _ in range(cfg.track_iters if iters is None else iters):
         T = T_init @ se3_exp(torch.cat([rho, phi]))
         uv = sample_pixels(usable[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
         loss, _ = frame_loss(model, cfg, K, uv, T.expand(len(uv), 4, 4), colour[uv[:, 1], uv[:, 0]],
@@ -504,7 +512,7 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
             T = T0
         else:  # Eq. (12) needs two earlier poses: frame 1 starts from frame 0's
             T = poses[-1] if n == 1 else const_velocity(poses[-1], poses[-2])
-            T, track_loss = track(model, cfg, K, colour, depth, T, gen)
+            T, track_loss = track(model, cfg, K, colour, depth, T, gen, track_iters(cfg, n))
         t1 = time.perf_counter()
         if (n % cfg.map_every == 0 or n == n_frames - 1) and bool((depth > 0).any()):
             T, map_loss = map_keyframe(model, cfg, K, keyframes,
@@ -849,7 +857,7 @@ def run(cfg, scene, out_dir, log=print):
             traj.write(tum_line(scene.timestamps[ids[n]], est[-1]) + "\n")
             traj.flush()  # an interrupted run keeps what it did
             spent += track_s, map_s
-            iters += [cfg.track_iters * (track_loss is not None), (map_loss is not None) * (
+            iters += [track_iters(cfg, n) * (track_loss is not None), (map_loss is not None) * (
                 cfg.map_iters_first if n == 0 else cfg.map_iters)]
             show = lambda x, none="-": none if x is None else f"{x:.5f}"
             dist = np.nan if gt is None else 100 * np.linalg.norm(est[-1][:3, 3] - gt[n, :3, 3])

@@ -885,7 +885,7 @@ def test_the_loop_initialises_each_frame_by_constant_velocity(monkeypatch):
         truth.append(truth[-1] @ A)
     truth = [T.float() for T in truth]
     starts = []
-    def fake_track(model, cfg, K, colour, depth, T_init, gen):
+    def fake_track(model, cfg, K, colour, depth, T_init, gen, iters=None):
         starts.append(T_init)
         return truth[len(starts)], 0.0
     monkeypatch.setattr(dfslam, "track", fake_track)
@@ -898,6 +898,34 @@ def test_the_loop_initialises_each_frame_by_constant_velocity(monkeypatch):
     for k in range(2, 6):
         torch.testing.assert_close(starts[k - 1], truth[k], atol=1e-5, rtol=0)
     assert [s[0] for s in steps][1:] == truth[1:]
+
+
+def test_frames_without_a_tracked_velocity_prior_are_tracked_longer(monkeypatch, tiny_model):
+    """Frames 1..warmup_frames take warmup_factor x track_iters (frame 0 is not tracked);
+    warmup_frames 0 is the paper's fixed count. track runs exactly the iterations it is given."""
+    asked = []
+    monkeypatch.setattr(dfslam, "track", lambda *a: asked.append(a[-1]) or (a[5], 0.0))
+    monkeypatch.setattr(dfslam, "map_keyframe",
+                        lambda model, cfg, K, keyframes, frame, gen: (frame.c2w, 0.0))
+    frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 7
+    for warmup, expect in ((3, [50, 50, 50, 10, 10, 10]), (1, [50] + [10] * 5), (0, [10] * 6)):
+        asked.clear()
+        cfg = small_cfg(track_iters=10, warmup_frames=warmup, warmup_factor=5)
+        list(dfslam.slam(None, cfg, (8.0, 8.0, 3.5, 3.5), frames, torch.eye(4), None,
+                         n_frames=7, depth_scale=1000.0))
+        assert asked == expect
+    monkeypatch.undo()
+    scene, cfg, model = tiny_model
+    calls = []
+    real = dfslam.frame_loss
+    monkeypatch.setattr(dfslam, "frame_loss", lambda *a, **k: calls.append(1) or real(*a, **k))
+    colour, depth = dfslam.read_frame(scene, 1)
+    g = torch.Generator().manual_seed(0)
+    for iters in (None, 3):
+        calls.clear()
+        dfslam.track(model, cfg, scene.K, colour, depth, torch.tensor(scene.poses[0]).float(), g,
+                     iters)
+        assert len(calls) == (cfg.track_iters if iters is None else iters)
 
 
 def test_a_frame_with_depth_only_in_the_tracking_border_keeps_its_guess_and_edge_scales(tiny_model):
@@ -943,13 +971,15 @@ def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model, mon
 
 def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
     """Same seed: the lookup is bit-identical on any thread count (its split is fixed); the
-    decoders' BLAS reductions are not, by 1 ulp, so 9 frames agree to a micrometre, not a bit."""
+    decoders' BLAS reductions are not, by 1 ulp, so 9 frames agree to a micrometre, not a bit.
+    At the paper's fixed iterations: the warm-up's longer tracking amplifies the ulp to 0.1 mm."""
     before, traj = torch.get_num_threads(), {}
     try:
         for threads in (1, 3):
             torch.set_num_threads(threads)
             assert dfslam.main(["--scene", TINY, "--frames", "9", "--map-iters-first", "20",
-                                "--device", "cpu", "--out", str(tmp_path / str(threads))]) == 0
+                                "--warmup-frames", "0", "--device", "cpu",
+                                "--out", str(tmp_path / str(threads))]) == 0
             traj[threads] = np.loadtxt(tmp_path / str(threads) / "traj_est.txt")[:, 1:4]
     finally:
         torch.set_num_threads(before)
@@ -1397,6 +1427,10 @@ def test_make_tiny_makes_harder_rooms(tmp_path):
     step = lambda poses: np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     assert np.allclose(step(make_tiny.trajectory(5, 2.0)) / step(make_tiny.trajectory(10)[::2]),
                        1, atol=0.02)  # twice as fast: every other frame of the slow walk
+    walks = [make_tiny.trajectory(60, 1.2, path) for path in (0, 1, 2)]  # other walks, same pace
+    assert all(0.017 < step(w).min() and step(w).max() < 0.03 for w in walks)  # metres
+    assert min(np.abs(a[:, :3] - b[:, :3]).max() for a in walks for b in walks
+               if a is not b) > 0.1  # rotation or position apart somewhere along the walk
     rng = np.random.default_rng(0)
     obj = {**make_tiny.make_objects(rng), "extra": make_tiny.extra_objects(rng, 3)}
     centres = np.array([c for _, c, _ in obj["extra"]])

@@ -18,7 +18,8 @@ mesh_gt.ply (marching cubes of the analytic SDF, binary PLY).
     python data/make_tiny.py --width 1200 --height 680 --frames 20 --ss 1 --paper-settings \
         --out data/room0_synth                     # Replica's frame size, the paper's settings
     python data/make_tiny.py --width 320 --height 240 --frames 60 --photo --objects 13 \
-        --speed 1.2 --seed 1 --out /tmp/hard1      # harder: photographs, clutter, faster camera
+        --speed 1.2 --seed 1 --path 1 --gt-voxel 0.02 --ss 1 --out /tmp/hard1
+                                                   # harder: photographs, clutter, own walk
 
 Deterministic: the same arguments give byte-identical files. Uses numpy and scikit-image only.
 """
@@ -177,13 +178,19 @@ def look(yaw, pitch, roll):
     return np.stack([c * r + s * d, -s * r + c * d, f], 1)
 
 
-def trajectory(n, speed=1.0):
-    """A smooth walk, about 2 cm and 1 degree a frame (times speed), swaying and bobbing."""
+def trajectory(n, speed=1.0, path=0):
+    """A smooth walk, about 2 cm and 1 degree a frame (times speed), swaying and bobbing. Path 0
+    is data/tiny's; any other number draws its own phases and turn rate (a different walk)."""
     i = np.arange(n, dtype=float) * speed
-    pos = np.stack([-0.9 + 0.015 * i, 0.25 * np.sin(i / 14.0), 1.25 + 0.06 * np.sin(i / 9.0)], 1)
-    yaw = np.deg2rad(25.0 - 1.0 * i + 4.0 * np.sin(i / 11.0))
-    pitch = np.deg2rad(-18.0 + 5.0 * np.sin(i / 13.0))
-    roll = np.deg2rad(3.0 * np.sin(i / 10.0))
+    ph, turn = np.zeros(6), 1.0  # phases of sway, bob, yaw wobble, pitch, roll; turn (deg/frame)
+    if path:
+        r = np.random.default_rng(1000 + path)
+        ph, turn = r.uniform(0, 2 * np.pi, 6), r.uniform(0.9, 1.5) * r.choice([-1, 1])
+    pos = np.stack([-0.9 + 0.015 * i, 0.25 * np.sin(i / 14.0 + ph[0]),
+                    1.25 + 0.06 * np.sin(i / 9.0 + ph[1])], 1)
+    yaw = np.deg2rad(25.0 - turn * i + 4.0 * np.sin(i / 11.0 + ph[2]))
+    pitch = np.deg2rad(-18.0 + 5.0 * np.sin(i / 13.0 + ph[3]))
+    roll = np.deg2rad(3.0 * np.sin(i / 10.0 + ph[4]))
     poses = np.tile(np.eye(4), (n, 1, 1))
     for k in range(n):
         poses[k, :3, :3] = look(yaw[k], pitch[k], roll[k])
@@ -265,6 +272,7 @@ def main(argv=None):
     ap.add_argument("--photo", action="store_true", help="photographic textures (scikit-image's)")
     ap.add_argument("--objects", type=int, default=0, help="small objects added on the floor")
     ap.add_argument("--speed", type=float, default=1.0, help="scale of the per-frame motion")
+    ap.add_argument("--path", type=int, default=0, help="camera walk (0: data/tiny's)")
     ap.add_argument("--gt-voxel", type=float, default=MESH_VOXEL, help="mesh_gt.ply spacing (m)")
     ap.add_argument("--paper-settings", action="store_true",
                     help="no 'config' in scene.json: dfslam.Config's defaults (the paper's) apply")
@@ -280,7 +288,7 @@ def main(argv=None):
     fx = fy = 0.75 * W                                             # ~67 degree horizontal view
     K = (fx, fy, (W - 1) / 2, (H - 1) / 2)                         # pixel centres at integers
     bound = np.stack([ROOM_MIN - BOUND_MARGIN, ROOM_MAX + BOUND_MARGIN], 1)
-    poses = trajectory(a.frames, a.speed)
+    poses = trajectory(a.frames, a.speed, a.path)
     os.makedirs(os.path.join(a.out, "results"), exist_ok=True)
     for k, c2w in enumerate(poses):
         colour, depth = render(c2w, K, H, W, obj, tables, a.ss)
