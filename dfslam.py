@@ -71,8 +71,8 @@ class Config:
     # -- tracking (Sec. 3.3; learning rates and betas from the authors)
     track_pixels: int = 2000  # paper: R_t
     track_iters: int = 8  # paper (Replica)
-    warmup_frames: int = 3  # ours: frames 1-3 lack a tracked velocity prior; 0 = the paper
-    warmup_factor: int = 5  # ours: those frames take 5 x track_iters
+    warmup_frames: int = 3  # ours: frames 1..3 lack a velocity prior from tracked motion; 0 = paper
+    warmup_factor: int = 5  # ours: so they take this many times track_iters (see track_iters)
     track_edge: int = 75  # authors: border (px of the input, before --downscale) not tracked
     track_lr_trans: float = 0.002  # authors' lr_T (m)
     track_lr_rot: float = 0.002  # authors' lr_R 0.001 on a quaternion ~ 0.002 rad
