@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: MIT
 """Convert a TUM RGB-D sequence (or your own recording in its format) into the layout dfslam.py
 reads, once:
 
@@ -23,6 +24,7 @@ import argparse
 import json
 import os
 import sys
+from typing import NamedTuple
 
 import imageio.v3 as iio
 import numpy as np
@@ -33,28 +35,96 @@ from scene_layout import BadInput, new_scene_folder, run_main, write_frame, writ
 
 MAX_DT = 0.08  # s: the peers' tolerance when pairing RGB with depth and pose timestamps
 DEPTH_SCALE = 5000.0  # TUM depth png units per metre
-CAMERAS = {  # TUM's calibration: fx, fy, cx, cy, and OpenCV distortion k1 k2 p1 p2 k3 of colour
+
+# TUM's calibration: fx, fy, cx, cy, and OpenCV distortion k1 k2 p1 p2 k3 of colour.
+CAMERAS = {
     "freiburg1": ((517.3, 516.5, 318.6, 255.3), (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
     "freiburg2": ((520.9, 521.0, 325.1, 249.7), (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
-    "freiburg3": ((535.4, 539.2, 320.1, 247.6), None)}  # fr3 images come undistorted
+    "freiburg3": ((535.4, 539.2, 320.1, 247.6), None),  # fr3 images come undistorted
+}
+
 # The paper's TUM iterations; the rest from the authors' configs (lr_R 0.0025 on a quaternion is
 # about 0.005 rad); their SDF-centre weight differs per sequence: fr1 6000, fr2 250, fr3 2000.
-CONFIG = dict(track_iters=15, map_iters=30, n_strat=48, detach_color_weights=False,
-              track_lr_trans=0.005, track_lr_rot=0.005, map_lr_grid=0.005, crop_edge=8)
+CONFIG = dict(
+    track_iters=15,
+    map_iters=30,
+    n_strat=48,
+    detach_color_weights=False,
+    track_lr_trans=0.005,
+    track_lr_rot=0.005,
+    map_lr_grid=0.005,
+    crop_edge=8,
+)
 SDF_CENTRE = {"freiburg1": 6000.0, "freiburg2": 250.0, "freiburg3": 2000.0}
 MESH_VOXEL = {"freiburg2": 0.02}  # authors: fr2 meshes at 2 cm, the others at 1 cm
 
 
+class Camera(NamedTuple):
+    """A recording's camera: freiburg1/2/3 (or None), fx fy cx cy, distortion (or None)."""
+    freiburg: str
+    intrinsics: tuple
+    distortion: tuple
+    depth_scale: float
+    bound: list  # [[xmin, xmax], [ymin, ymax], [zmin, zmax]] or None
+
+
+class Sequence(NamedTuple):
+    """What the lists say, associated: per kept frame its stamp, colour and depth file, pose."""
+    stamps: list
+    colour_files: list
+    depth_files: list
+    poses: np.ndarray  # (N, 4, 4), NaN where unknown, or None
+
+
+# ---- reading ---------------------------------------------------------------------------------
 def read_list(path, columns):
     """The rows of a TUM list file ('#' lines are comments) -> stamps (N,) as written, as
     numbers (N,), and the other columns."""
     try:
-        rows = [ln.split() for ln in open(path) if ln.strip() and not ln.startswith("#")]
+        with open(path) as f:
+            rows = [line.split() for line in f if line.strip() and not line.startswith("#")]
         if not rows or any(len(r) < columns for r in rows):
             raise ValueError(f"no lines, or a line with fewer than {columns} columns")
-        return [r[0] for r in rows], np.array([float(r[0]) for r in rows]), [r[1:] for r in rows]
+        stamps = [r[0] for r in rows]
+        times = np.array([float(r[0]) for r in rows])
     except (OSError, ValueError) as e:
         raise BadInput(f"{path}: {e}") from None
+    return stamps, times, [r[1:] for r in rows]
+
+
+def read_own_camera(path):
+    """SRC/scene.json as a dict, or {} without one."""
+    if not os.path.exists(path):
+        return {}
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except ValueError as e:
+        raise BadInput(f"{path}: not valid JSON ({e})") from None
+
+
+def camera_of(src, args):
+    """The Camera: freiburg by the folder's name, else SRC/scene.json, and the flags over both."""
+    name = os.path.basename(os.path.normpath(src))
+    own_path = os.path.join(src, "scene.json")
+    own = read_own_camera(own_path)
+
+    freiburg = next((k for k in CAMERAS if k in name), None)
+    intrinsics, distortion = CAMERAS.get(freiburg, (None, None))
+    if all(k in own for k in ("fx", "fy", "cx", "cy")):
+        intrinsics = tuple(own[k] for k in ("fx", "fy", "cx", "cy"))
+        distortion = own.get("distortion")
+    intrinsics = args.camera or intrinsics
+    distortion = args.distortion or distortion
+    if intrinsics is None:
+        raise BadInput(f"{src}: no camera: the folder name names no freiburg1/2/3, and neither "
+                       f"{own_path} (fx, fy, cx, cy) nor --camera gives one")
+
+    bound = own.get("bound")
+    if args.bound:
+        bound = np.reshape(args.bound, (3, 2)).tolist()
+    depth_scale = own.get("depth_scale", args.depth_scale)
+    return Camera(freiburg, intrinsics, distortion, depth_scale, bound)
 
 
 def nearest(t, ref):
@@ -67,40 +137,107 @@ def nearest(t, ref):
     return order[j], np.abs(s[j] - t)
 
 
+def read_poses(path, t_rgb):
+    """groundtruth.txt's pose nearest each RGB time (N,) within MAX_DT -> (N, 4, 4), NaN rows
+    where none is that close."""
+    _, t_gt, rows = read_list(path, 8)
+    k, gap = nearest(t_rgb, t_gt)
+    try:
+        gt = np.array([r[:7] for r in rows], float)[k]  # (N, 7): tx ty tz qx qy qz qw
+    except ValueError as e:
+        raise BadInput(f"{path}: {e}") from None
+
+    known = gap < MAX_DT
+    poses = np.full((len(t_rgb), 4, 4), np.nan)
+    poses[known] = np.eye(4)
+    poses[known, :3, :3] = Rotation.from_quat(gt[known, 3:]).as_matrix()  # scalar last
+    poses[known, :3, 3] = gt[known, :3]
+    return poses
+
+
+def read_sequence(src, frames):
+    """rgb.txt, depth.txt and groundtruth.txt associated: the first `frames` (0: all) RGB frames
+    with a depth frame, from the first one with a pose on."""
+    stamps, t_rgb, rgb = read_list(os.path.join(src, "rgb.txt"), 2)
+    _, t_dep, dep = read_list(os.path.join(src, "depth.txt"), 2)
+    j, gap = nearest(t_rgb, t_dep)
+    keep = np.flatnonzero(gap < MAX_DT)
+
+    poses = None
+    gt_path = os.path.join(src, "groundtruth.txt")
+    if os.path.exists(gt_path):
+        poses = read_poses(gt_path, t_rgb[keep])
+        known = np.isfinite(poses).all((1, 2))
+        first = np.argmax(known) if known.any() else len(keep)  # the map's origin needs one
+        keep = keep[first:]
+        poses = poses[first:]
+
+    keep = keep[:frames or None]
+    if poses is not None:
+        poses = poses[:len(keep)]
+    return Sequence(
+        stamps=[stamps[i] for i in keep],
+        colour_files=[os.path.join(src, rgb[i][0]) for i in keep],
+        depth_files=[os.path.join(src, dep[j[i]][0]) for i in keep],
+        poses=poses,
+    )
+
+
 def undistort(colour, intrinsics, distortion):
     """Colour (H, W, 3) through OpenCV's lens model: each output pixel samples (bilinearly) the
     point where the lens imaged its ray."""
-    (fx, fy, cx, cy), (k1, k2, p1, p2, k3) = intrinsics, distortion
+    fx, fy, cx, cy = intrinsics
+    k1, k2, p1, p2, k3 = distortion
     v, u = np.mgrid[:colour.shape[0], :colour.shape[1]].astype(float)
-    x, y = (u - cx) / fx, (v - cy) / fy
+    x = (u - cx) / fx
+    y = (v - cy) / fy
+
     r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([map_coordinates(colour[..., c].astype(float), [yd * fy + cy, xd * fx + cx],
-                                     order=1, mode="nearest") for c in range(3)], -1)
+
+    where = [yd * fy + cy, xd * fx + cx]  # rows, columns in the distorted image
+    channels = []
+    for c in range(3):
+        plane = colour[..., c].astype(float)
+        channels.append(map_coordinates(plane, where, order=1, mode="nearest"))
+    return np.stack(channels, -1)
 
 
-def camera_of(src, args):
-    """(intrinsics, distortion, depth scale, bound): freiburg by name, SRC/scene.json, or flags."""
-    name = os.path.basename(os.path.normpath(src))
-    own = os.path.join(src, "scene.json")
-    meta = {}
-    if os.path.exists(own):
+# ---- checking --------------------------------------------------------------------------------
+def check(src, sequence):
+    """Refuse a sequence with no frame to convert."""
+    if not sequence.stamps:
+        raise BadInput(f"{src}: no RGB frame has a depth frame (and a pose) within {MAX_DT} s")
+
+
+# ---- writing ---------------------------------------------------------------------------------
+def write_frames(dst, sequence, camera):
+    """Each frame's colour (undistorted where the lens needs it) and depth -> (H, W)."""
+    for n, (colour_file, depth_file) in enumerate(zip(sequence.colour_files,
+                                                       sequence.depth_files)):
         try:
-            meta = json.load(open(own))
-        except ValueError as e:
-            raise BadInput(f"{own}: not valid JSON ({e})") from None
-    fr = next((k for k in CAMERAS if k in name), None)
-    intr, dist = CAMERAS[fr] if fr else (None, None)
-    if all(k in meta for k in ("fx", "fy", "cx", "cy")):
-        intr, dist = tuple(meta[k] for k in ("fx", "fy", "cx", "cy")), meta.get("distortion")
-    intr, dist = args.camera or intr, args.distortion or dist
-    if intr is None:
-        raise BadInput(f"{src}: no camera: the folder name names no freiburg1/2/3, and neither "
-                       f"{own} (fx, fy, cx, cy) nor --camera gives one")
-    bound = args.bound and np.reshape(args.bound, (3, 2)).tolist()
-    return fr, intr, dist, meta.get("depth_scale", args.depth_scale), bound or meta.get("bound")
+            colour = iio.imread(colour_file)[..., :3]
+        except Exception as e:  # imageio raises many kinds; name the file
+            raise BadInput(f"{colour_file}: unreadable ({e})") from None
+        H, W = colour.shape[:2]
+        if camera.distortion:
+            flat = undistort(colour, camera.intrinsics, camera.distortion)
+            colour = np.clip(np.round(flat), 0, 255).astype(np.uint8)
+            write_frame(dst, n, colour_file, depth_file, colour)
+        else:  # the file is copied as it is
+            write_frame(dst, n, colour_file, depth_file)
+    return H, W
+
+
+def scene_config(freiburg):
+    """CONFIG with the sequence's mesh voxel and, for freiburg1/2/3, its SDF-centre weight."""
+    config = dict(CONFIG, mesh_voxel=MESH_VOXEL.get(freiburg, 0.01))
+    if freiburg:
+        centre = {"sdf_centre": SDF_CENTRE[freiburg]}
+        config.update(track_weights=centre, map_weights=centre)
+    return config
 
 
 def convert(argv):
@@ -113,50 +250,19 @@ def convert(argv):
     ap.add_argument("--depth-scale", type=float, default=DEPTH_SCALE, help="png units a metre")
     ap.add_argument("--bound", type=float, nargs=6, help="xmin xmax ymin ymax zmin zmax (m)")
     args = ap.parse_args(argv)
-    src, dst = args.src, args.dst
-    if not os.path.isdir(src):
-        raise BadInput(f"{src}: no such folder")
-    fr, intr, dist, depth_scale, bound = camera_of(src, args)
-    stamps, t_rgb, rgb = read_list(os.path.join(src, "rgb.txt"), 2)
-    _, t_dep, dep = read_list(os.path.join(src, "depth.txt"), 2)
-    j, gap = nearest(t_rgb, t_dep)
-    keep = np.flatnonzero(gap < MAX_DT)
-    poses, gt_path = None, os.path.join(src, "groundtruth.txt")
-    if os.path.exists(gt_path):
-        _, t_gt, gt = read_list(gt_path, 8)
-        k, gap = nearest(t_rgb[keep], t_gt)
-        try:
-            gt = np.array([g[:7] for g in gt], float)[k]  # (N, 7): tx ty tz qx qy qz qw
-        except ValueError as e:
-            raise BadInput(f"{gt_path}: {e}") from None
-        poses = np.full((len(keep), 4, 4), np.nan)
-        known = gap < MAX_DT
-        poses[known] = np.eye(4)
-        poses[known, :3, :3] = Rotation.from_quat(gt[known, 3:]).as_matrix()  # scalar last
-        poses[known, :3, 3] = gt[known, :3]
-        first = np.argmax(known) if known.any() else len(keep)  # the map's origin needs a pose
-        keep, poses = keep[first:], poses[first:]
-    keep = keep[:args.frames or None]
-    poses = None if poses is None else poses[:len(keep)]
-    if not len(keep):
-        raise BadInput(f"{src}: no RGB frame has a depth frame (and a pose) within {MAX_DT} s")
-    new_scene_folder(dst)
-    for n, i in enumerate(keep):
-        colour_file, depth_file = os.path.join(src, rgb[i][0]), os.path.join(src, dep[j[i]][0])
-        try:
-            colour = iio.imread(colour_file)[..., :3]
-        except Exception as e:  # imageio raises many kinds; name the file
-            raise BadInput(f"{colour_file}: unreadable ({e})") from None
-        H, W = colour.shape[:2]
-        if dist:  # else the file is copied as it is
-            colour = np.clip(np.round(undistort(colour, intr, dist)), 0, 255).astype(np.uint8)
-        write_frame(dst, n, colour_file, depth_file, colour if dist else None)
-    config = dict(CONFIG, mesh_voxel=MESH_VOXEL.get(fr, 0.01))
-    if fr:
-        config.update(track_weights={"sdf_centre": SDF_CENTRE[fr]},
-                      map_weights={"sdf_centre": SDF_CENTRE[fr]})
-    camera = dict(H=H, W=W, fx=intr[0], fy=intr[1], cx=intr[2], cy=intr[3], depth_scale=depth_scale)
-    write_scene(dst, camera, config, [stamps[i] for i in keep], poses, bound)
+    if not os.path.isdir(args.src):
+        raise BadInput(f"{args.src}: no such folder")
+
+    camera = camera_of(args.src, args)
+    sequence = read_sequence(args.src, args.frames)
+    check(args.src, sequence)
+
+    new_scene_folder(args.dst)
+    H, W = write_frames(args.dst, sequence, camera)
+    fx, fy, cx, cy = camera.intrinsics
+    intrinsics = dict(H=H, W=W, fx=fx, fy=fy, cx=cx, cy=cy, depth_scale=camera.depth_scale)
+    write_scene(args.dst, intrinsics, scene_config(camera.freiburg), sequence.stamps,
+                sequence.poses, camera.bound)
 
 
 if __name__ == "__main__":

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: MIT
 """The scene layout dfslam.py reads, written by the dataset converters (prepare_tum.py,
 prepare_scannet.py) so that each dataset's quirks are dealt with once, here in data/:
 
