@@ -125,7 +125,7 @@ class Config:
     # -- run
     seed: int = 0  # same seed, device and thread count: the same trajectory
     device: str = "auto"  # auto = cuda, then mps, then cpu
-    lookup_split: int = 2  # CPU lookup (trilinear_stacked): points in this many batches
+    lookup_split: int = 8  # CPU lookup (trilinear_stacked): points in this many batches
 
 
 # %% ---- Preliminaries: poses and rays ----
@@ -741,8 +741,13 @@ def trilinear_stacked(grid, t, align_corners, split):
     along z. Points go in `split` batches, which the sampler runs on parallel threads: a fixed
     split, not the thread count, keeps the float sums the same on any machine.
 
-    Measured on a 2-core Xeon at the paper's settings (a room0-sized bound, 2000 tracking and
-    4000 mapping rays of 40 samples), whole iterations against `trilinear`: SPEEDUP."""
+    Measured on a 2-core Xeon, whole iterations at the paper's settings (a room0-sized bound,
+    2000 tracking rays, 4000 mapping rays over 10 keyframes, 40 samples a ray), medians of 3
+    interleaved rounds: tracking 1479 -> 507 ms (2.9 x), mapping 3674 -> 1754 ms (2.1 x) against
+    `trilinear`. Splits 2, 4 and 8 cost the same on 2 cores (medians of two sittings, 3 and 4
+    rounds: tracking 455-507 ms, mapping 1517-1754 ms); 16 made mapping 17-33 % slower (the
+    grids' gradient is summed over the batches). The default, 8, leaves threads to use on a
+    larger machine."""
     _, C, n_z, n_y, n_x = grid.shape  # (1, C, D, H, W)
     n = t.new_tensor([n_x, n_y, n_z])  # CPU only: no host-to-device copy
 
