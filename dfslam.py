@@ -311,8 +311,8 @@ class SceneModel(nn.Module):
 
         # Tiling periods (authors): with M the largest extent, level l repeats every
         #   period_l = M / (q_l * scene_reso),  q_l = freq_l / (max(freq) * max(reso)),
-        # so the finest level (highest frequency, largest grid) has M / scene_reso metres a
-        # cell, and coarser levels repeat less often.
+        # so the finest level (highest frequency, largest grid) has about M / scene_reso
+        # metres a cell, and coarser levels repeat less often.
         q = torch.tensor(cfg.freq_bands) / max(resos) / max(cfg.freq_bands)  # (levels,)
         periods_g = max(extent) / (q * cfg.scene_reso_g)
         periods_a = max(extent) / (q * cfg.scene_reso_a)
@@ -407,6 +407,7 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
         tr=cfg.tr,
         gen=gen,
     )
+
     rgb, depth, sdf = render_rays(
         model,
         rays_o,
@@ -1058,7 +1059,8 @@ def cull_unseen(verts, faces, views, K, tr):
     """Faces with a vertex some view (c2w (4, 4), depth (H, W)) saw in front, inside the image and
     at most tr behind the depth (authors' culling) -> kept vertex ids, faces re-indexed."""
     fx, fy, cx, cy = K
-    seen = np.zeros(len(verts), bool)
+    seen = np.zeros(len(verts), bool)  # (V,) seen by any view yet
+
     for c2w, depth in views:
         H, W = depth.shape
         p = (verts - c2w[:3, 3]) @ c2w[:3, :3]  # camera coordinates (V, 3)
@@ -1072,6 +1074,7 @@ def cull_unseen(verts, faces, views, K, tr):
         cols = u.clip(0, W - 1).astype(int)
         d = np.where(ok, depth[rows, cols], 0)  # (V,) the depth measured there
         seen |= ok & (d > 0) & (d + tr >= p[:, 2])
+
     used, remap = np.unique(faces[seen[faces].any(1)], return_inverse=True)
     return used, remap.reshape(-1, 3)
 
@@ -1105,6 +1108,7 @@ def render_image(model, cfg, K, c2w, depth, gen):
     v, u = torch.nonzero(depth > 0, as_tuple=True)
     rgb = depth.new_zeros(*depth.shape, 3)
     d_hat = torch.zeros_like(depth)
+
     with torch.no_grad():
         for k in torch.arange(len(u), device=depth.device).split(cfg.render_chunk):
             uv = torch.stack([u[k], v[k]], -1)  # (R, 2)
@@ -1392,6 +1396,7 @@ def build_parser():
     ap = argparse.ArgumentParser(description="DF-SLAM, one file: track and map an RGB-D scene.")
     ap.add_argument("--scene", required=True, help="scene folder (results/, scene.json, ...)")
     ap.add_argument("--out", help="output folder (default out/<scene name>)")
+
     notes = field_notes()
     for f in dataclasses.fields(Config):
         ap.add_argument(

@@ -502,7 +502,7 @@ def test_single_level_basis_keeps_the_parameter_budget():
     assert abs(cell(single) / cell(full) - 1) < 0.05
 
 
-# ---- Eq. (2)-(4): weights and depth ----------------------------------------------------------
+# ---- Sec. 3.1: weights and depth, Eq. (2)-(4) ------------------------------------------------
 def test_weights_match_per_sample_loop():
     g = torch.Generator().manual_seed(3)
     sdf = torch.randn(6, 15, generator=g, dtype=torch.float64)
@@ -1732,6 +1732,37 @@ def test_the_parser_builds_when_the_file_is_pasted_into_a_notebook():
     args = parser.parse_args(["--scene", "x", "--map-iters", "3"])
     assert args.map_iters == 3
     assert args.scene == "x"
+
+
+def code_names(code):
+    """The global and attribute names a function's code (and its nested code) uses."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if inspect.iscode(const):
+            names |= code_names(const)
+    return names
+
+
+def test_each_cell_pasted_in_order_uses_only_what_the_cells_above_define():
+    """Run dfslam.py's `# %%` cells one at a time, as a notebook does: every function a cell
+    defines calls only what this cell and the cells above have defined."""
+    with open(dfslam.__file__) as f:
+        source = f.read()
+    cells = source.split("\n# %% ----")
+    assert len(cells) == 14
+    top_level = {name for name in vars(dfslam) if not name.startswith("__")}
+    namespace = {"__name__": "notebook"}
+    for k, cell in enumerate(cells):
+        filename = f"<cell {k}>"
+        exec(compile(cell if k == 0 else "# %% ----" + cell, filename, "exec"), namespace)
+        for obj in list(namespace.values()):
+            functions = [obj]
+            if inspect.isclass(obj):
+                functions = list(vars(obj).values())
+            for fn in functions:
+                if inspect.isfunction(fn) and fn.__code__.co_filename == filename:
+                    later = (code_names(fn.__code__) & top_level) - set(namespace)
+                    assert not later, (fn.__name__, later)
 
 
 def test_loss_weights_from_scene_json_as_a_list_or_by_name():

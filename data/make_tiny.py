@@ -108,17 +108,22 @@ def extra_objects(rng, n):
     return objects
 
 
+def length_outside(q):
+    """|max(q, 0)| over the last axis: how far outside along the axes that are."""
+    return np.linalg.norm(np.maximum(q, 0), axis=-1)
+
+
 def box_sdf(p, c, h, r):
     """A box of half-size h with edges rounded by r, centred at c."""
     q = np.abs(p - c) - h + r
-    outside = np.linalg.norm(np.maximum(q, 0), axis=-1)
+    outside = length_outside(q)
     return outside + np.minimum(q.max(-1), 0) - r
 
 
 def cube_sdf(p, c, r):
     """A cube of half-size r centred at c."""
     q = np.abs(p - c) - r
-    outside = np.linalg.norm(np.maximum(q, 0), axis=-1)
+    outside = length_outside(q)
     return outside + np.minimum(q.max(-1), 0)
 
 
@@ -135,7 +140,7 @@ def cylinder_sdf(p, c, r, h):
     radial = np.hypot(q[:, 0], q[:, 1]) - r
     axial = np.abs(q[:, 2]) - h
     d = np.stack([radial, axial], -1)
-    outside = np.linalg.norm(np.maximum(d, 0), axis=-1)
+    outside = length_outside(d)
     return np.minimum(d.max(-1), 0) + outside
 
 
@@ -150,6 +155,7 @@ def part_sdfs(p, obj):
     box = obj["box"]
     torus = obj["torus"]
     cylinder = obj["cylinder"]
+
     parts = [
         room,
         sphere_sdf(p, sphere["c"], sphere["r"]),
@@ -157,6 +163,7 @@ def part_sdfs(p, obj):
         torus_sdf(p, torus["c"], torus["R"], torus["r"]),
         cylinder_sdf(p, cylinder["c"], cylinder["r"], cylinder["h"]),
     ]
+
     for kind, c, r in obj.get("extra", []):
         if kind == "sphere":
             parts.append(sphere_sdf(p, c, r))
@@ -188,7 +195,8 @@ def value_noise(p, table, freq):
     x = p * freq
     i = np.floor(x).astype(int)
     f = x - i
-    f = f * f * (3 - 2 * f)
+    f = f * f * (3 - 2 * f)  # smoothstep
+
     out = 0.0
     for corner in np.ndindex(2, 2, 2):
         o = np.array(corner)
@@ -287,6 +295,7 @@ def photo_albedo(p, part, n, photos, tile=0.8):
     x, y, z = p.T
     u = np.where(axis == 0, y, x)  # the two other coordinates
     v = np.where(axis == 2, y, z)
+
     col = np.zeros_like(p)
     for k in np.unique(part):
         img = photos[k % len(photos)]
@@ -313,7 +322,8 @@ def look(yaw, pitch, roll):
     r = np.cross(f, [0.0, 0.0, 1.0])
     r /= np.linalg.norm(r)
     d = np.cross(f, r)
-    c = np.cos(roll)
+
+    c = np.cos(roll)  # roll about the forward axis
     s = np.sin(roll)
     right = c * r + s * d
     down = -s * r + c * d
@@ -335,6 +345,7 @@ def trajectory(n, speed=1.0, path=0):
     x = -0.9 + 0.015 * i
     y = 0.25 * np.sin(i / 14.0 + ph[0])
     z = 1.25 + 0.06 * np.sin(i / 9.0 + ph[1])
+    centres = np.stack([x, y, z], 1)  # (n, 3)
     wobble = 4.0 * np.sin(i / 11.0 + ph[2])
     yaw = np.deg2rad(25.0 - turn * i + wobble)
     nod = 5.0 * np.sin(i / 13.0 + ph[3])
@@ -345,7 +356,7 @@ def trajectory(n, speed=1.0, path=0):
     for k in range(n):
         R = look(yaw[k], pitch[k], roll[k])
         poses[k, :3, :3] = R
-        poses[k, :3, 3] = (x[k], y[k], z[k])
+        poses[k, :3, 3] = centres[k]
     return poses
 
 
@@ -369,11 +380,13 @@ def cast(c2w, K, H, W, obj, du, dv):
     rows = np.arange(H) + dv
     cols = np.arange(W) + du
     v, u = np.meshgrid(rows, cols, indexing="ij")
+
     x = (u - cx) / fx
     y = (v - cy) / fy
     dirs = np.stack([x, y, np.ones_like(u)], -1)
     dirs = dirs.reshape(-1, 3)  # (H W, 3)
-    dw = dirs @ c2w[:3, :3].T
+    dw = dirs @ c2w[:3, :3].T  # world directions, |d_z| = 1 in the camera
+
     norm = np.linalg.norm(dw, axis=-1, keepdims=True)
     t = sphere_trace(o, dw / norm, obj)
     p = o + t[:, None] * dw / norm
@@ -385,6 +398,7 @@ def render(c2w, K, H, W, obj, tables, ss):
     p, depth = cast(c2w, K, H, W, obj, 0.0, 0.0)
     light = np.array([0.4, 0.3, 0.85])
     light = light / np.linalg.norm([0.4, 0.3, 0.85])
+
     colour = 0.0
     offsets = (np.arange(ss) + 0.5) / ss - 0.5
     for du in offsets:
@@ -423,6 +437,8 @@ def parse_args(argv):
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--ss", type=int, default=2,
                     help="colour supersampling per axis")
+
+    # rooms harder than data/tiny
     ap.add_argument("--photo", action="store_true",
                     help="photographic textures (scikit-image's)")
     ap.add_argument("--objects", type=int, default=0,

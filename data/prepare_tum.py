@@ -222,6 +222,7 @@ def write_frames(dst, sequence, camera):
         except Exception as e:  # imageio raises many kinds; name the file
             raise BadInput(f"{colour_file}: unreadable ({e})") from None
         H, W = colour.shape[:2]
+
         if camera.distortion:
             flat = undistort(colour, camera.intrinsics, camera.distortion)
             colour = np.clip(np.round(flat), 0, 255).astype(np.uint8)
