@@ -38,9 +38,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as nnf
-from PIL import Image, ImageDraw
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
 from scipy.spatial.transform import Rotation
-from skimage import draw, measure
+from skimage import measure
 
 
 # %% ---- Config: the only source of numbers ----
@@ -114,7 +115,7 @@ class Config:
     comp_threshold: float = 0.05  # NICE-SLAM protocol: completion ratio counts gt within 5 cm
     eval_every: int = 4  # re-render every k-th input view for depth L1 and PSNR
     n_pictures: int = 3  # input | rendered | error pictures written
-    picture_width: int = 720  # pictures are enlarged by whole pixels to about this width
+    picture_dpi: int = 100  # pixels per inch of each picture and figure (PNG)
     render_chunk: int = 8192  # rays per batch when rendering whole images
     # -- input
     frames: int = 0  # use the first N frames (0 = all)
@@ -193,14 +194,21 @@ def sample_pixels(valid, n, valid_frac, gen, edge=0):
     return torch.stack([u, v], -1)  # (B, n, 2)
 
 
-def sample_z(depth, *, n_strat, n_surf, far, halfwidth, tr, gen):
-    """Depths of samples along each ray (R,) -> (R, S): stratified over [0, far * D] plus n_surf
-    around D, merged, sorted and each jittered uniformly between its neighbours' midpoints."""
+def z_nodes(depth, *, n_strat, n_surf, far, halfwidth, tr):
+    """The samples' depths before jitter (R,) -> (R, S), unsorted: n_strat evenly over
+    [0, far D], then n_surf evenly over D +- halfwidth tr."""
     t_strat = torch.linspace(0, 1, n_strat, device=depth.device)
     t_surf = torch.linspace(-1, 1, n_surf, device=depth.device)
     z_strat = far * depth[:, None] * t_strat  # (R, n_strat)
     z_surf = depth[:, None] + halfwidth * tr * t_surf  # (R, n_surf)
-    z = torch.cat([z_strat, z_surf], -1).sort(-1).values  # (R, S)
+    return torch.cat([z_strat, z_surf], -1)  # (R, S)
+
+
+def sample_z(depth, *, n_strat, n_surf, far, halfwidth, tr, gen):
+    """Depths of samples along each ray (R,) -> (R, S): z_nodes, sorted, each jittered uniformly
+    between its neighbours' midpoints (so the order stays)."""
+    nodes = z_nodes(depth, n_strat=n_strat, n_surf=n_surf, far=far, halfwidth=halfwidth, tr=tr)
+    z = nodes.sort(-1).values  # (R, S)
 
     mids = 0.5 * (z[:, 1:] + z[:, :-1])  # (R, S - 1)
     lo = torch.cat([z[:, :1], mids], -1)  # (R, S)
@@ -279,20 +287,25 @@ class FactorGrids(nn.Module):
         self.register_buffer("periods", periods)  # (levels,) metres
         self.lookup = lookup
 
-    def forward(self, x):
-        """Feature f(x) = b(x) * c(x), per channel, at world points x (P, 3) -> (P, C)."""
+    def basis_features(self, x):
+        """b(x) at world points x (P, 3) -> (P, C): each level tiles the scene with its period
+        (a tile's ends are end nodes), the levels' channels side by side."""
         lo = self.bound[:, 0]
-        hi = self.bound[:, 1]
-
-        # The basis: each level tiles the scene with its period; a tile's ends are end nodes.
         levels = []
         for grid, period in zip(self.basis, self.periods):
             levels.append(self.lookup(grid, periodic_coords(x, lo, period), True))
-        b = torch.cat(levels, -1)  # (P, C)
+        return torch.cat(levels, -1)  # (P, C)
 
-        # The coefficients: one grid of cells over the bound, clamped at its faces.
-        c = self.lookup(self.coeff, (x - lo) / (hi - lo), False)  # (P, C)
-        return b * c
+    def coeff_features(self, x):
+        """c(x) at world points x (P, 3) -> (P, C): one grid of cells over the bound, clamped
+        at its faces."""
+        lo = self.bound[:, 0]
+        hi = self.bound[:, 1]
+        return self.lookup(self.coeff, (x - lo) / (hi - lo), False)  # (P, C)
+
+    def forward(self, x):
+        """Feature f(x) = b(x) * c(x), per channel, at world points x (P, 3) -> (P, C)."""
+        return self.basis_features(x) * self.coeff_features(x)
 
 
 class SceneModel(nn.Module):
@@ -353,15 +366,23 @@ class SceneModel(nn.Module):
         return sdf, self.app(x)
 
 
-def sdf_to_weights(sdf, beta):
-    """TSDF to opacity and rendering weights, Eq. (2)-(3): (R, S) -> (R, S)."""
-    alpha = 1 - torch.exp(-beta * torch.sigmoid(-sdf * beta))  # Eq. (2): a sample's opacity
+def opacity(sdf, beta):
+    """A sample's opacity alpha from its TSDF, Eq. (2): (R, S) -> (R, S)."""
+    return 1 - torch.exp(-beta * torch.sigmoid(-sdf * beta))  # Eq. (2)
 
-    # Transmittance prod_{j<i} (1 - alpha_j); the authors' 1e-10 keeps it from reaching 0.
+
+def transmittance(alpha):
+    """prod_{j<i} (1 - alpha_j) along each ray (R, S) -> (R, S); the authors' 1e-10 keeps it
+    from reaching 0."""
     trans = torch.cumprod(1 - alpha + 1e-10, -1)  # prod over j <= i
     ones = torch.ones_like(trans[:, :1])
-    trans = torch.cat([ones, trans[:, :-1]], -1)  # over j < i
-    return alpha * trans  # Eq. (3)
+    return torch.cat([ones, trans[:, :-1]], -1)  # over j < i
+
+
+def sdf_to_weights(sdf, beta):
+    """TSDF to opacity and rendering weights, Eq. (2)-(3): (R, S) -> (R, S)."""
+    alpha = opacity(sdf, beta)
+    return alpha * transmittance(alpha)  # Eq. (3)
 
 
 def render_depth(weights, z_vals):
@@ -514,17 +535,17 @@ def track_iters(cfg, n):
     return cfg.track_iters
 
 
-def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
-    """Pose-only optimisation of one frame (H, W, 3), (H, W) on the frozen map, from T_init
-    (4, 4), for iters (default track_iters): the pose with the lowest loss seen (as the authors)
-    and that loss, or (T_init, None) when no valid depth lies clear of the border."""
+def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
+    """Tracking's iterations on the frozen map, frame (H, W, 3), (H, W), from T_init (4, 4):
+    yields each iteration's pose (4, 4) and its loss (), Eq. (11), before Adam's step, both
+    detached; nothing when no valid depth lies clear of the border."""
     H, W = depth.shape
     e = cfg.track_edge // cfg.downscale
     usable = depth > 0
     inner = usable[e:H - e, e:W - e]
     frac = inner.float().mean().item()  # once a frame, not per iteration
     if not frac > 0:
-        return T_init, None
+        return
 
     # The pose is T_init exp(rho, phi): Adam moves a small increment, not the matrix.
     dev = depth.device
@@ -534,29 +555,46 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
               {"params": [phi], "lr": cfg.track_lr_rot}]
     opt = torch.optim.Adam(groups, betas=cfg.track_betas)
 
-    best_loss = torch.tensor(float("inf"), device=dev)
-    best_T = T_init
     model.requires_grad_(False)  # the map is frozen: no gradients into grids or decoders
-    for _ in range(cfg.track_iters if iters is None else iters):
-        T = T_init @ se3_exp(torch.cat([rho, phi]))
-        uv = sample_pixels(usable[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
-        u = uv[:, 0]
-        v = uv[:, 1]
-        c2w = T.expand(len(uv), 4, 4)  # (R, 4, 4)
-        rgb_m = colour[v, u]  # (R, 3)
-        depth_m = depth[v, u]  # (R,)
-        loss, _ = frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen,
-                             weights=cfg.track_weights, outlier=cfg.track_outlier)
+    try:
+        for _ in range(iters):
+            T = T_init @ se3_exp(torch.cat([rho, phi]))
+            uv = sample_pixels(usable[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
+            u = uv[:, 0]
+            v = uv[:, 1]
+            c2w = T.expand(len(uv), 4, 4)  # (R, 4, 4)
+            rgb_m = colour[v, u]  # (R, 3)
+            depth_m = depth[v, u]  # (R,)
+            loss, _ = frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen,
+                                 weights=cfg.track_weights, outlier=cfg.track_outlier)
+            yield T.detach(), loss.detach()
 
-        # Keep the lowest-loss pose, on the device: no host sync per iteration.
-        better = loss.detach() < best_loss
-        best_loss = torch.where(better, loss.detach(), best_loss)
-        best_T = torch.where(better, T.detach(), best_T)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        model.requires_grad_(True)
 
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    model.requires_grad_(True)
+
+def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
+    """Pose-only optimisation of one frame (H, W, 3), (H, W) on the frozen map, from T_init
+    (4, 4), for iters (default track_iters): the pose with the lowest loss seen (as the authors)
+    and that loss, or (T_init, None) when no valid depth lies clear of the border."""
+    if iters is None:
+        iters = cfg.track_iters
+    best_loss = torch.tensor(float("inf"), device=depth.device)
+    best_T = T_init
+    n_steps = 0
+
+    # Keep the lowest-loss pose, on the device: no host sync per iteration.
+    for T, loss in track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
+        better = loss < best_loss
+        best_loss = torch.where(better, loss, best_loss)
+        best_T = torch.where(better, T, best_T)
+        n_steps += 1
+
+    if not n_steps:
+        return T_init, None
     return orthonormalize(best_T), best_loss.item()
 
 
@@ -670,6 +708,17 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     return orthonormalize(T).detach(), loss.item()
 
 
+def choose_window(cfg, K, keyframes, frame, gen):
+    """How much of the current frame (a Keyframe) each earlier Keyframe sees (B,), and the
+    window select_window takes from that: keyframe indices, oldest first."""
+    pts = covisible_points(frame, K, gen, pixels=cfg.covis_pixels, points=cfg.covis_points,
+                           near=cfg.covis_near, behind=cfg.covis_behind)
+    H, W = frame.depth.shape
+    kf_poses = torch.stack([kf.c2w for kf in keyframes])  # (B, 4, 4)
+    overlap = covisibility(pts, kf_poses, K, H, W, cfg.covis_margin)
+    return overlap, select_window(overlap, cfg.map_window)
+
+
 def map_keyframe(model, cfg, K, keyframes, frame, gen):
     """Map the current frame (a Keyframe) over its window, refine the window's poses from the
     (joint_after + 2)-th keyframe on, and keep the frame as a keyframe. -> its pose, the loss."""
@@ -678,12 +727,7 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
         iters = cfg.map_iters_first
         n_fixed = 1
     else:
-        pts = covisible_points(frame, K, gen, pixels=cfg.covis_pixels, points=cfg.covis_points,
-                               near=cfg.covis_near, behind=cfg.covis_behind)
-        H, W = frame.depth.shape
-        kf_poses = torch.stack([kf.c2w for kf in keyframes])  # (B, 4, 4)
-        overlap = covisibility(pts, kf_poses, K, H, W, cfg.covis_margin)
-        window = select_window(overlap, cfg.map_window)
+        _, window = choose_window(cfg, K, keyframes, frame, gen)
         frames = [keyframes[k] for k in window] + [frame]
         iters = cfg.map_iters
         if len(keyframes) > cfg.joint_after:
@@ -991,7 +1035,7 @@ def read_frame(scene, i):
     return torch.from_numpy(colour), torch.from_numpy(depth)
 
 
-# %% ---- The trajectory: ATE and TUM files ----
+# %% ---- The trajectory: ATE, TUM files and the per-frame log ----
 def align_rigid(src, dst):
     """R, t minimising sum |R src + t - dst|^2 over (N, 3), no scale (Horn; as evo_ape -a)."""
     mu_s = src.mean(0)
@@ -1002,10 +1046,15 @@ def align_rigid(src, dst):
     return R, mu_d - R @ mu_s
 
 
+def aligned_errors(est_t, gt_t):
+    """Each camera's distance (cm) from the ground truth (N, 3) after rigid alignment, (N,)."""
+    R, t = align_rigid(est_t, gt_t)
+    return 100 * np.linalg.norm(est_t @ R.T + t - gt_t, axis=1)
+
+
 def ate(est_t, gt_t):
     """ATE of camera positions (N, 3) after rigid alignment, in cm."""
-    R, t = align_rigid(est_t, gt_t)
-    err = np.linalg.norm(est_t @ R.T + t - gt_t, axis=1) * 100
+    err = aligned_errors(est_t, gt_t)
     return {
         "ate_rmse_cm": float(np.sqrt((err ** 2).mean())),
         "ate_mean_cm": float(err.mean()),
@@ -1021,6 +1070,24 @@ def tum_line(stamp, c2w):
         q = -q
     numbers = [*c2w[:3, 3], *q]
     return f"{stamp} " + " ".join(f"{x:.9f}" for x in numbers)
+
+
+def step_line(n, step, dist_cm):
+    """One line of steps.txt: the frame, the tracking and mapping losses and ms, |t - t_gt| in
+    cm (nan: not run, or no ground truth)."""
+    numbers = [step.track_loss, 1e3 * step.track_s, step.map_loss, 1e3 * step.map_s, dist_cm]
+    numbers = [np.nan if x is None else x for x in numbers]
+    return f"{n} " + " ".join(f"{x:.6g}" for x in numbers)
+
+
+STEPS_HEADER = "# frame track_loss track_ms map_loss map_ms dist_cm\n"
+
+
+def read_steps(path):
+    """A run's steps.txt -> a dict of its columns (N,), nan where a step did not run."""
+    table = read_table(path)
+    names = STEPS_HEADER[2:].split()
+    return {name: table[:, k] for k, name in enumerate(names)}
 
 
 # %% ---- Reconstruction: mesh, culling, re-rendered views, pictures ----
@@ -1104,6 +1171,54 @@ def write_ply(path, verts, faces, colours=None):
         out.write(v.tobytes() + f.tobytes())
 
 
+PLY_TYPES = dict(  # PLY's type names; numpy's own (int8, float32, ...) are allowed too
+    char="i1",
+    uchar="u1",
+    short="i2",
+    ushort="u2",
+    int="i4",
+    uint="u4",
+    float="f4",
+    double="f8",
+)
+
+
+def ply_dtype(name):
+    """A PLY property type -> a little-endian numpy type string."""
+    if name in PLY_TYPES:
+        return "<" + PLY_TYPES[name]
+    return "<" + np.dtype(name).str[1:]
+
+
+def read_ply(path):
+    """Vertices (V, 3), triangles (F, 3), colours (V, 3) or None of a binary little-endian PLY
+    (a vertex element of scalar properties, then a face element of one list property)."""
+    try:
+        with open(path, "rb") as fh:
+            head, _, body = fh.read().partition(b"end_header\n")
+    except OSError as e:
+        raise InputError(f"{path}: {e.strerror}") from None
+    words = [line.split() for line in head.decode("ascii", "replace").splitlines()]
+    need(["format", "binary_little_endian", "1.0"] in words,
+         f"{path}: not a binary little-endian PLY (MeshLab can convert it)")
+    try:
+        counts = {w[1]: int(w[2]) for w in words if w[:1] == ["element"]}
+        props = [w[1:] for w in words if w[:1] == ["property"]]
+        vertex_type = [(name, ply_dtype(kind)) for kind, name in props[:-1]]
+        count_type, index_type = props[-1][1], props[-1][2]  # 'list uchar int vertex_indices'
+        face_type = [("n", ply_dtype(count_type)), ("i", ply_dtype(index_type), 3)]
+        v = np.frombuffer(body, vertex_type, counts["vertex"])
+        f = np.frombuffer(body, face_type, counts["face"], v.nbytes)["i"]
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise InputError(f"{path}: not a triangle mesh this reader knows ({e})") from None
+
+    verts = np.stack([v[c] for c in "xyz"], 1).astype(float)
+    colours = None
+    if "red" in v.dtype.names:
+        colours = np.stack([v[c] for c in ("red", "green", "blue")], 1)
+    return verts, f.astype(np.int64), colours
+
+
 def render_image(model, cfg, K, c2w, depth, gen):
     """Render every pixel with measured depth of one view -> colour (H, W, 3), depth (H, W)."""
     v, u = torch.nonzero(depth > 0, as_tuple=True)
@@ -1122,69 +1237,75 @@ def render_image(model, cfg, K, c2w, depth, gen):
     return rgb, d_hat
 
 
-COLOUR_STOPS = np.array([  # about viridis, dark to bright
-    [13, 8, 90],
-    [25, 100, 150],
-    [50, 180, 115],
-    [240, 230, 40],
-])
+def save_figure(fig, path, dpi):
+    """A matplotlib Figure as a PNG, with neither a timestamp nor a version in its metadata:
+    the same figure, the same bytes."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=dpi, metadata={"Software": None})
 
 
-def colour_map(x):
-    """Values in [0, 1] (clipped) -> uint8 colours (..., 3) along COLOUR_STOPS."""
-    x = np.clip(x, 0, 1)
-    at = np.linspace(0, 1, len(COLOUR_STOPS))
-    channels = [np.interp(x, at, stop) for stop in COLOUR_STOPS.T]
-    return np.stack(channels, -1).astype(np.uint8)
+def show_image(fig, ax, image, title, **style):
+    """An image on ax without pixel ticks; a colour bar beside it unless it is RGB."""
+    shown = ax.imshow(image, **style)
+    ax.set_title(title, fontsize=10)
+    ax.set_axis_off()
+    if image.ndim == 2:
+        fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
 
 
-def to_uint8(image):
-    """An image in [0, 1] (clipped) -> uint8."""
-    return (np.clip(image, 0, 1) * 255).astype(np.uint8)
-
-
-def view_picture(colour, rgb, depth, d_hat, tr, width):
-    """Input | rendered | error, colour above (error x 4) and depth below (error full scale
-    2 tr), colour-mapped -> (2H, 3W, 3) uint8, enlarged by whole pixels to about `width`."""
-    colour_error = 4 * np.abs(rgb - colour).mean(-1)
-    top = [to_uint8(colour), to_uint8(rgb), colour_map(colour_error)]
-
-    depth_error = (depth > 0) * np.abs(d_hat - depth) / (2 * tr)
+def draw_view(colour, rgb, depth, d_hat, tr, frame):
+    """Input | rendered | error of one view (numpy: colour, rgb (H, W, 3) in [0, 1], depth,
+    d_hat (H, W) metres) -> a Figure: colour above, depth below (viridis, in metres, both on
+    one scale), the depth error in cm up to 2 tr."""
+    valid = depth > 0
     far = depth.max()
-    bottom = [colour_map(depth / far), colour_map(d_hat / far), colour_map(depth_error)]
+    depth_shown = np.where(valid, depth, np.nan)  # no depth: blank, not 0 m
+    d_hat_shown = np.where(valid, d_hat, np.nan)
+    colour_error = np.abs(rgb - colour).mean(-1)  # (H, W)
+    depth_error = 100 * np.abs(d_hat_shown - depth_shown)  # (H, W) cm
 
-    image = np.concatenate([np.concatenate(top, 1), np.concatenate(bottom, 1)])
-    k = -(-width // image.shape[1])  # ceil(width / image width)
-    return image.repeat(k, 0).repeat(k, 1)
+    fig = Figure(figsize=(11, 5.6))
+    axes = fig.subplots(2, 3)
+    show_image(fig, axes[0, 0], np.clip(colour, 0, 1), "input colour")
+    show_image(fig, axes[0, 1], np.clip(rgb, 0, 1), "rendered colour, Eq. (6)")
+    show_image(fig, axes[0, 2], colour_error, "|colour error| (mean of R, G, B)",
+               cmap="viridis", vmin=0, vmax=0.25)
+    depth_scale = dict(cmap="viridis", vmin=0, vmax=far)
+    show_image(fig, axes[1, 0], depth_shown, "input depth [m]", **depth_scale)
+    show_image(fig, axes[1, 1], d_hat_shown, "rendered depth [m], Eq. (4)", **depth_scale)
+    show_image(fig, axes[1, 2], depth_error, "|depth error| [cm]",
+               cmap="viridis", vmin=0, vmax=200 * tr)
+    fig.suptitle(f"Frame {frame} re-rendered at its estimated pose")
+    fig.subplots_adjust(left=0.01, right=0.95, bottom=0.02, top=0.88, wspace=0.12, hspace=0.22)
+    return fig
 
 
-def trajectory_picture(est_t, gt_t, size=480):
-    """Top view of the ground-truth (white) and aligned estimated (orange) camera centres."""
+def top_axes(positions):
+    """The two world axes (sorted) that positions (N, 3) spread most along: a top view."""
+    return np.sort(np.argsort(positions.std(0))[1:])
+
+
+def draw_trajectory(est_t, gt_t):
+    """Top view of the ground-truth and the rigidly aligned estimated camera centres (N, 3),
+    in metres -> a Figure titled with the ATE."""
     ate_cm = ate(est_t, gt_t)["ate_rmse_cm"]
     R, t = align_rigid(est_t, gt_t)
-    est_t = est_t @ R.T + t
+    aligned = est_t @ R.T + t
+    a, b = top_axes(gt_t)
 
-    # The two axes the cameras move most along, scaled together into the picture.
-    axes = np.sort(np.argsort(gt_t.std(0))[1:])
-    both = np.concatenate([gt_t, est_t])[:, axes]
-    lo = both.min(0)
-    span = max(np.ptp(both, 0).max(), 1e-6)
-
-    image = np.full((size, size, 3), 30)
-    white = (255, 255, 255)
-    orange = (255, 140, 0)
-    for pts, colour in ((gt_t, white), (est_t, orange)):
-        q = (pts[:, axes] - lo) / span * (size - 60) + 30  # 30 px clear of the edges
-        q = q.astype(int)
-        for (x0, y0), (x1, y1) in zip(q[:-1], q[1:]):
-            rr, cc, val = draw.line_aa(size - 1 - y0, x0, size - 1 - y1, x1)
-            val = val[:, None]
-            image[rr, cc] = val * colour + (1 - val) * image[rr, cc]  # anti-aliased
-
-    picture = Image.fromarray(image.astype(np.uint8))
-    caption = f"ATE RMSE {ate_cm:.2f} cm (white: ground truth, orange: estimate, aligned)"
-    ImageDraw.Draw(picture).text((10, 8), caption, fill=white)
-    return np.asarray(picture)
+    fig = Figure(figsize=(6, 5.4))
+    ax = fig.subplots()
+    ax.plot(gt_t[:, a], gt_t[:, b], color="0.15", lw=1.5, label="ground truth")
+    ax.plot(aligned[:, a], aligned[:, b], color="tab:orange", lw=1.5,
+            label="estimate, aligned (rotation + translation)")
+    ax.plot(gt_t[0, a], gt_t[0, b], "o", color="0.15", label="first frame")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel(f"{'xyz'[a]} [m]")
+    ax.set_ylabel(f"{'xyz'[b]} [m]")
+    ax.set_title(f"Camera centres, top view: ATE RMSE {ate_cm:.2f} cm")
+    ax.legend(fontsize=9)
+    ax.grid(alpha=0.3)
+    return fig
 
 
 def input_views(scene, ids, poses):
@@ -1224,8 +1345,8 @@ def rerender_views(model, cfg, scene, ids, est, out_dir):
         psnr.append(-10 * math.log10(mse))
         if n in shown:
             images = [t.cpu().numpy() for t in (colour, rgb_hat, depth, d_hat)]
-            picture = view_picture(*images, cfg.tr, cfg.picture_width)
-            iio.imwrite(os.path.join(out_dir, f"view_{ids[n]:06d}.png"), picture)
+            fig = draw_view(*images, cfg.tr, ids[n])
+            save_figure(fig, os.path.join(out_dir, f"view_{ids[n]:06d}.png"), cfg.picture_dpi)
     return {"depth_l1_cm": float(np.mean(l1)), "psnr_db": float(np.mean(psnr))}
 
 
@@ -1239,8 +1360,8 @@ def reconstruct(cfg, scene, ids, model, est, out_dir):
         ok = np.isfinite(scene.poses[ids]).all((1, 2))
         if ok.sum() > 2:
             gt_t = scene.poses[ids][ok, :3, 3]
-            picture = trajectory_picture(est[ok, :3, 3], gt_t)
-            iio.imwrite(os.path.join(out_dir, "trajectory.png"), picture)
+            fig = draw_trajectory(est[ok, :3, 3], gt_t)
+            save_figure(fig, os.path.join(out_dir, "trajectory.png"), cfg.picture_dpi)
 
     saved = {
         "state": model.state_dict(),
@@ -1249,6 +1370,605 @@ def reconstruct(cfg, scene, ids, model, est, out_dir):
     }  # plain tensors and a string: loads with weights_only=True
     torch.save(saved, os.path.join(out_dir, "map.pt"))
     return metrics
+
+
+# %% ---- Figures: each equation at work, drawn from the run's own map ----
+# Each figure has a function that computes its numbers (plain arrays, from a model, a Config
+# and the scene) and one that draws them as a matplotlib Figure; write_figures saves all six
+# under figures/. In a notebook, call either half on a finished run or on load_map's.
+def up_axis(poses):
+    """The world axis (0, 1 or 2) nearest the cameras' mean up (-y in OpenCV axes), from poses
+    (N, 4, 4): rooms are filmed with the camera roughly upright."""
+    up = poses[:, :3, 1].mean(0)  # (3,) the mean down, in the world
+    return int(np.abs(up).argmax())
+
+
+def view_points(depth, c2w, K):
+    """Every pixel's measured surface point (H, W, 3), world coordinates, of one view."""
+    H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2).float()  # (H W, 2)
+    rays_o, rays_d = pixel_rays(uv, K, c2w.expand(len(uv), 4, 4))
+    points = rays_o + depth.reshape(-1, 1) * rays_d  # (H W, 3)
+    return points.reshape(H, W, 3)
+
+
+def upright_heights(depth, c2w, K, axis):
+    """Heights along world axis `axis` of a view's measured points whose surface stands upright
+    (its normal, from the next pixels' points, within 45 degrees of horizontal) -> (P,)."""
+    points = view_points(depth, c2w, K)
+    corner = points[:-1, :-1]  # (H - 1, W - 1, 3)
+    normal = torch.linalg.cross(points[:-1, 1:] - corner, points[1:, :-1] - corner)
+    measured = (depth[:-1, :-1] > 0) & (depth[:-1, 1:] > 0) & (depth[1:, :-1] > 0)
+    upright = normal[..., axis].abs() < math.sqrt(0.5) * normal.norm(dim=-1)
+    return corner[measured & upright][:, axis]
+
+
+def slice_height(heights, *, band=0.15, bin_m=0.05):
+    """A height through the objects: the bin_m-wide bin holding the most upright surface
+    (walls hold the same at every height, objects add theirs), searched between the band and
+    1 - band quantiles of the heights, so that floor and ceiling clutter is left out."""
+    lo, hi = np.quantile(heights, [band, 1 - band])
+    edges = np.arange(lo, hi + bin_m, bin_m)
+    counts, _ = np.histogram(heights, edges)
+    k = int(counts.argmax())
+    return float(edges[k] + bin_m / 2)
+
+
+def mesh_section(verts, faces, axis, height):
+    """Where a triangle mesh (V, 3), (F, 3) crosses the plane x[axis] = height: segments
+    (M, 2, 3), one a triangle that has vertices on both sides."""
+    d = verts[:, axis] - height  # (V,)
+    below = d[faces] < 0  # (F, 3)
+    f = faces[below.any(1) & ~below.all(1)]  # (M, 3)
+
+    # The two edges of each triangle whose ends lie on opposite sides, and where they cross.
+    start = f
+    end = np.roll(f, -1, 1)  # edges 0-1, 1-2, 2-0
+    cuts = (d[start] < 0) != (d[end] < 0)  # (M, 3)
+    t = d[start] / np.where(cuts, d[start] - d[end], 1)
+    points = verts[start] + t[..., None] * (verts[end] - verts[start])  # (M, 3, 3)
+    two = np.argsort(~cuts, 1, kind="stable")[:, :2]  # (M, 2)
+    return np.take_along_axis(points, two[..., None], 1)  # (M, 2, 3)
+
+
+class GridSlice(NamedTuple):
+    """The factor-grid figure's numbers on a horizontal slice, each image (n_b, n_a): world
+    axes a, b across it; the coarsest and finest basis level's channel (its index in f)."""
+    axes: tuple  # (a, b): the world axes along the image's columns and rows
+    extent: tuple  # (a_lo, a_hi, b_lo, b_hi) metres
+    height: float  # metres along the third (vertical) axis
+    channels: tuple  # (coarse, finest): their index among the C channels of f
+    periods: tuple  # (coarse, finest) metres: each level's tile
+    basis_coarse: np.ndarray  # b at the coarse channel
+    basis_fine: np.ndarray  # b at the finest channel
+    coeff: np.ndarray  # c at the finest channel
+    feature: np.ndarray  # f = b * c at the finest channel, Eq. (1)'s input
+    sdf: np.ndarray  # s(x), Eq. (1), units of tr
+    section: np.ndarray  # (M, 2, 2) the ground-truth mesh's cross-section on (a, b), or None
+
+
+def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
+    """The geometry factor grids on the plane x[axis] = height across the bound, `pixels`
+    along its longer side -> GridSlice; gt_mesh (verts, faces) adds its cross-section."""
+    grids = model.geo
+    bound = grids.bound.cpu().numpy()
+    a, b = [k for k in range(3) if k != axis]
+    step = max(np.ptp(bound[[a, b]], 1)) / pixels
+    along_a = np.arange(bound[a, 0] + step / 2, bound[a, 1], step)
+    along_b = np.arange(bound[b, 0] + step / 2, bound[b, 1], step)
+    grid_b, grid_a = np.meshgrid(along_b, along_a, indexing="ij")  # (n_b, n_a)
+    x = np.zeros((*grid_a.shape, 3))
+    x[..., a] = grid_a
+    x[..., b] = grid_b
+    x[..., axis] = height
+
+    dev = grids.bound.device
+    points = torch.tensor(x.reshape(-1, 3), dtype=torch.float32, device=dev)  # (P, 3)
+    with torch.no_grad():
+        basis = grids.basis_features(points)  # (P, C)
+        coeff = grids.coeff_features(points)  # (P, C)
+        sdf = model.sdf(points)  # (P,)
+    ends = np.cumsum([g.shape[1] for g in grids.basis]) - 1  # each level's last channel
+    coarse = int(ends[0])  # the last: the first channels are the smoothest atoms
+    fine = int(ends[-1])
+
+    def image(values):
+        return values.reshape(grid_a.shape).cpu().numpy()
+
+    section = None
+    if gt_mesh is not None:
+        section = mesh_section(*gt_mesh, axis, height)[..., [a, b]]
+    periods = grids.periods.tolist()
+    return GridSlice(
+        axes=(a, b),
+        extent=(bound[a, 0], bound[a, 1], bound[b, 0], bound[b, 1]),
+        height=height,
+        channels=(coarse, fine),
+        periods=(periods[0], periods[-1]),
+        basis_coarse=image(basis[:, coarse]),
+        basis_fine=image(basis[:, fine]),
+        coeff=image(coeff[:, fine]),
+        feature=image(basis[:, fine] * coeff[:, fine]),
+        sdf=image(sdf),
+        section=section,
+    )
+
+
+def mark_tiles(ax, extent, origin, period):
+    """Dashed lines where a basis level's tiles meet, inside extent (a_lo, a_hi, b_lo, b_hi)."""
+    for k, (lo, hi) in enumerate((extent[:2], extent[2:])):
+        for edge in np.arange(origin[k], hi, period)[1:]:
+            if k == 0:
+                ax.axvline(edge, color="white", lw=0.8, ls="--")
+            else:
+                ax.axhline(edge, color="white", lw=0.8, ls="--")
+
+
+def draw_factor_slice(g):
+    """GridSlice -> a Figure: the coarse and finest basis channel (tiles marked), the
+    coefficient channel, their product f, and s(x) with its zero level beside the ground
+    truth's cross-section."""
+    fig = Figure(figsize=(13, 7.6))
+    axes = fig.subplots(2, 3)
+    names = "xyz"
+    origin = (g.extent[0], g.extent[2])
+    style = dict(extent=g.extent, origin="lower", cmap="viridis")
+    coarse, fine = g.channels
+    panels = [
+        (g.basis_coarse, f"coarsest basis level, b channel {coarse}\ntile {g.periods[0]:.2f} m"),
+        (g.basis_fine, f"finest basis level, b channel {fine}\ntile {g.periods[1]:.2f} m"),
+        (g.coeff, f"coefficient grid, c channel {fine}"),
+        (g.feature, f"f = b * c, channel {fine} (Sec. 3.1)"),
+    ]
+    for ax, (values, title) in zip(axes.flat, panels):
+        shown = ax.imshow(values, **style)
+        fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.03)
+        ax.set_title(title, fontsize=10)
+    mark_tiles(axes[0, 0], g.extent, origin, g.periods[0])
+    mark_tiles(axes[0, 1], g.extent, origin, g.periods[1])
+
+    sdf_ax = axes[1, 1]
+    shown = sdf_ax.imshow(g.sdf.clip(-1, 1), extent=g.extent, origin="lower", cmap="RdBu",
+                          vmin=-1, vmax=1)
+    fig.colorbar(shown, ax=sdf_ax, fraction=0.046, pad=0.03)
+    sdf_ax.set_title("s(x) = MLP_g(f_g(x)) [tr], Eq. (1)\nzero level black", fontsize=10)
+    level_ax = axes[1, 2]
+    level_ax.set_title("zero level of s against the ground truth", fontsize=10)
+    for ax in (sdf_ax, level_ax):
+        ax.contour(g.sdf, levels=[0], extent=g.extent, colors="black", linewidths=1)
+    if g.section is not None:
+        level_ax.add_collection(LineCollection(g.section, colors="tab:orange", linewidths=1,
+                                               label="ground-truth mesh"))
+        level_ax.legend(fontsize=8, loc="upper right")
+    level_ax.set_xlim(g.extent[:2])
+    level_ax.set_ylim(g.extent[2:])
+    level_ax.set_aspect("equal")
+    for ax in axes.flat:
+        ax.set_xlabel(f"{names[g.axes[0]]} [m]", fontsize=9)
+        ax.set_ylabel(f"{names[g.axes[1]]} [m]", fontsize=9)
+    vertical = names[3 - sum(g.axes)]
+    fig.suptitle(f"Factor grids (Sec. 3.1, Eq. 1): the geometry field on the slice "
+                 f"{vertical} = {g.height:.2f} m")
+    fig.subplots_adjust(left=0.06, right=0.96, bottom=0.07, top=0.88, wspace=0.35, hspace=0.38)
+    return fig
+
+
+class RayProfile(NamedTuple):
+    """One ray's samples (S,) and what Eq. (2)-(4) and the loss bands make of them."""
+    z: np.ndarray  # sample depths along the optical axis (m)
+    surface: np.ndarray  # True: one of the n_surf samples around D, else stratified
+    sdf: np.ndarray  # s at each sample, units of tr
+    alpha: np.ndarray  # opacity, Eq. (2)
+    trans: np.ndarray  # transmittance prod_{j<i} (1 - alpha_j)
+    weights: np.ndarray  # w = alpha * trans, Eq. (3)
+    free: np.ndarray  # the samples the free-space term sees, Eq. (9)
+    centre: np.ndarray  # ... the SDF term's centre band, Eq. (10)
+    tail: np.ndarray  # ... the SDF term's tail, Eq. (10)
+    depth_m: float  # D, measured
+    depth: float  # sum w z, Eq. (4)
+    tr: float
+    centre_band: float
+
+
+def central_pixel(depth):
+    """The pixel (u, v) with depth nearest the image's centre."""
+    H, W = depth.shape
+    v, u = torch.nonzero(depth > 0, as_tuple=True)
+    gap = (u - (W - 1) / 2) ** 2 + (v - (H - 1) / 2) ** 2
+    k = int(gap.argmin())
+    return int(u[k]), int(v[k])
+
+
+def ray_profile(model, cfg, K, depth, c2w, pixel, gen):
+    """Render the ray through pixel (u, v) of a view (depth (H, W), c2w (4, 4)) as training
+    samples it -> RayProfile."""
+    u, v = pixel
+    uv = torch.tensor([[u, v]], dtype=torch.float32, device=depth.device)
+    rays_o, rays_d = pixel_rays(uv, K, c2w[None])
+    depth_m = depth[v, u][None]  # (1,)
+    with torch.no_grad():
+        _, d_hat, sdf, z = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
+    nodes = z_nodes(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
+                    halfwidth=cfg.surf_halfwidth, tr=cfg.tr)
+    surface = torch.argsort(nodes, dim=-1, stable=True) >= cfg.n_strat  # jitter keeps the order
+    alpha = opacity(sdf, cfg.beta)
+    bands = sample_masks(z, depth_m, tr=cfg.tr, centre_band=cfg.centre_band)
+
+    def row(values):
+        return values[0].cpu().numpy()
+
+    return RayProfile(
+        z=row(z),
+        surface=row(surface),
+        sdf=row(sdf),
+        alpha=row(alpha),
+        trans=row(transmittance(alpha)),
+        weights=row(sdf_to_weights(sdf, cfg.beta)),
+        free=row(bands[0]),
+        centre=row(bands[1]),
+        tail=row(bands[2]),
+        depth_m=depth_m.item(),
+        depth=d_hat.item(),
+        tr=cfg.tr,
+        centre_band=cfg.centre_band,
+    )
+
+
+def shade_bands(ax, r):
+    """The truncation region D +- tr and its centre band, and the measured and rendered depth."""
+    ax.axvspan(r.depth_m - r.tr, r.depth_m + r.tr, color="tab:orange", alpha=0.15)
+    band = r.centre_band * r.tr
+    ax.axvspan(r.depth_m - band, r.depth_m + band, color="tab:red", alpha=0.2)
+    ax.axvline(r.depth_m, color="black", ls="--", lw=1, label="D, measured")
+    ax.axvline(r.depth, color="tab:green", lw=1, label="sum w z, Eq. (4)")
+
+
+def draw_ray(r, title):
+    """RayProfile -> a Figure: s at each sample, coloured by the loss term that sees it, over
+    alpha, transmittance and weights; the whole ray on the left, D +- 2.5 tr on the right."""
+    fig = Figure(figsize=(13, 7))
+    axes = fig.subplots(2, 2, sharex="col")
+    terms = [
+        (r.free, "tab:blue", "free space, Eq. (9)"),
+        (r.centre, "tab:red", "SDF centre band, Eq. (10)"),
+        (r.tail, "tab:orange", "SDF tail, Eq. (10)"),
+        (~(r.free | r.centre | r.tail), "0.6", "no SDF term"),
+    ]
+    for column in range(2):
+        top = axes[0, column]
+        bottom = axes[1, column]
+        for ax in (top, bottom):
+            shade_bands(ax, r)
+        top.plot(r.z, r.sdf, color="0.7", lw=1)
+        for mask, colour, label in terms:
+            top.plot([], [], "s", color=colour, label=label)  # the legend's entry
+            for kind, marker in ((False, "o"), (True, "D")):
+                keep = mask & (r.surface == kind)
+                top.plot(r.z[keep], r.sdf[keep], marker, color=colour, ms=5)
+        top.set_ylim(-1.6, 1.6)
+        top.set_ylabel("s [tr]")
+        bottom.plot(r.z, r.alpha, ".-", color="tab:purple", label="alpha, Eq. (2)")
+        bottom.plot(r.z, r.trans, ".-", color="tab:gray", label="transmittance")
+        bottom.plot(r.z, r.weights, ".-", color="tab:green", label="w, Eq. (3)")
+        bottom.set_xlabel("z [m]")
+    axes[1, 1].set_xlim(r.depth_m - 2.5 * r.tr, r.depth_m + 2.5 * r.tr)
+    axes[0, 0].set_title("the whole ray (dots: stratified, diamonds: surface samples)")
+    axes[0, 1].set_title(f"near the surface: D +- tr shaded, centre band "
+                         f"+- {r.centre_band} tr darker")
+    axes[0, 1].legend(fontsize=8, loc="lower left")
+    axes[1, 1].legend(fontsize=8, loc="upper right")
+    fig.suptitle(title)
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.08, top=0.88, wspace=0.15, hspace=0.1)
+    return fig
+
+
+class TrackTrace(NamedTuple):
+    """Tracking one frame again, from each start: per iteration (starts, iters) the loss of
+    Eq. (11) and the pose's error against the ground truth (nan without it)."""
+    starts: tuple  # the starts' names
+    loss: np.ndarray  # (starts, iters)
+    trans_cm: np.ndarray  # (starts, iters)
+    rot_deg: np.ndarray  # (starts, iters)
+    kept: np.ndarray  # (starts,) the lowest-loss iteration: the pose track keeps
+    poses: np.ndarray  # (starts, iters, 4, 4)
+
+
+def pose_error(T, gt):
+    """Translation (cm) and rotation (degrees) between two poses (4, 4), numpy."""
+    trans_cm = 100 * np.linalg.norm(T[:3, 3] - gt[:3, 3])
+    cos = (np.trace(T[:3, :3].T @ gt[:3, :3]) - 1) / 2
+    return trans_cm, math.degrees(math.acos(np.clip(cos, -1, 1)))
+
+
+def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
+    """Track frame (colour, depth) from each of starts (a dict: name -> (4, 4)) for iters, the
+    generator seeded alike each time -> TrackTrace; gt (4, 4) numpy or None."""
+    colour, depth = frame
+    rows = []
+    for T_init in starts.values():
+        gen = torch.Generator(depth.device).manual_seed(seed)
+        steps = track_steps(model, cfg, K, colour, depth, T_init, gen, iters)
+        rows.append([(T.cpu().double().numpy(), loss.item()) for T, loss in steps])
+    poses = np.array([[T for T, _ in row] for row in rows])  # (starts, iters, 4, 4)
+    loss = np.array([[value for _, value in row] for row in rows])  # (starts, iters)
+
+    errors = np.full((*loss.shape, 2), np.nan)
+    if gt is not None:
+        for k, row in enumerate(poses):
+            errors[k] = [pose_error(T, gt) for T in row]
+    return TrackTrace(
+        starts=tuple(starts),
+        loss=loss,
+        trans_cm=errors[..., 0],
+        rot_deg=errors[..., 1],
+        kept=loss.argmin(1),  # the first lowest, as track's strict "<" keeps
+        poses=poses,
+    )
+
+
+def draw_tracking(t, title, budget):
+    """TrackTrace -> a Figure: loss, translation and rotation error per iteration, a line a
+    start, the kept iteration starred and the run's budget of iterations dotted."""
+    fig = Figure(figsize=(13, 4.4))
+    axes = fig.subplots(1, 3)
+    series = [
+        (t.loss, "loss, Eq. (11)"),
+        (t.trans_cm, "|t - t_gt| [cm]"),
+        (t.rot_deg, "rotation error [degrees]"),
+    ]
+    steps = np.arange(1, t.loss.shape[1] + 1)
+    for ax, (values, label) in zip(axes, series):
+        for k, name in enumerate(t.starts):
+            line = ax.plot(steps, values[k], ".-", label=f"from {name}")[0]
+            kept = t.kept[k]
+            ax.plot(steps[kept], values[k, kept], "*", ms=14, color=line.get_color())
+        ax.axvline(budget, color="0.4", ls=":", label=f"the run's {budget} iterations")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_yscale("log")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title + " (stars: the lowest loss, the pose tracking keeps)")
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.13, top=0.85, wspace=0.3)
+    return fig
+
+
+def read_keyframes(scene, ids, est, mapped):
+    """Keyframes of the run's mapped frames (positions in ids) at their estimated poses."""
+    keyframes = []
+    for n in mapped:
+        colour, depth = read_frame(scene, ids[n])
+        c2w = torch.tensor(est[n], dtype=torch.float32)
+        keyframes.append(make_keyframe(colour, depth, c2w, scene.depth_scale))
+    return keyframes
+
+
+class WindowChoice(NamedTuple):
+    """The mapping window of one keyframe: every earlier keyframe's co-visibility and choice."""
+    frames: np.ndarray  # (B + 1,) frame numbers: the earlier keyframes, then this one
+    overlap: np.ndarray  # (B,) the fraction of this keyframe's points each one sees
+    window: list  # indices into frames[:-1], oldest first: select_window's
+    centres: np.ndarray  # (B + 1, 3) camera centres
+    forward: np.ndarray  # (B + 1, 3) viewing directions (camera z)
+
+
+def window_choice(cfg, K, keyframes, frames, gen):
+    """The window map_keyframe chooses for keyframes[-1] among the earlier ones (frame numbers
+    `frames`), as choose_window measures it -> WindowChoice."""
+    overlap, window = choose_window(cfg, K, keyframes[:-1], keyframes[-1], gen)
+    poses = torch.stack([kf.c2w for kf in keyframes]).cpu().numpy()  # (B + 1, 4, 4)
+    return WindowChoice(
+        frames=np.asarray(frames),
+        overlap=overlap.cpu().numpy(),
+        window=window,
+        centres=poses[:, :3, 3],
+        forward=poses[:, :3, 2],
+    )
+
+
+def draw_window(w, up, map_window):
+    """WindowChoice -> a Figure: the co-visibility bars, the window's in orange, beside a top
+    view (across world axis `up`) of the keyframe cameras, the window's highlighted."""
+    fig = Figure(figsize=(13, 5))
+    bars, top = fig.subplots(1, 2, width_ratios=(1.3, 1))
+    chosen = np.isin(np.arange(len(w.overlap)), w.window)
+    colours = np.where(chosen, "tab:orange", "0.65")
+    bars.bar(w.frames[:-1], w.overlap, width=0.8 * np.diff(w.frames).min(), color=colours)
+    bars.bar(w.frames[-2], w.overlap[-1], width=0.8 * np.diff(w.frames).min(), color="none",
+             edgecolor="black", hatch="//", label="the last keyframe: always in")
+    bars.set_xlabel("keyframe (frame number)")
+    bars.set_ylabel("co-visibility: share of its points seen")
+    bars.set_title(f"|W| - 2 = {map_window - 2} most co-visible + the last keyframe "
+                   f"+ frame {w.frames[-1]}", fontsize=10)
+    bars.legend(fontsize=8)
+
+    a, b = [k for k in range(3) if k != up]
+    arrow = 0.15 * max(np.ptp(w.centres[:, [a, b]], 0).max(), 0.1)  # metres
+    current = np.arange(len(w.frames)) == len(w.frames) - 1
+    earlier = np.append(~chosen, False)
+    groups = [
+        (earlier, "0.65", "earlier keyframes"),
+        (np.append(chosen, False), "tab:orange", "in the window"),
+        (current, "tab:red", f"frame {w.frames[-1]}"),
+    ]
+    for keep, colour, label in groups:
+        c = w.centres[keep][:, [a, b]]
+        f = w.forward[keep][:, [a, b]]
+        top.quiver(c[:, 0], c[:, 1], f[:, 0], f[:, 1], color=colour, angles="xy",
+                   scale_units="xy", scale=1 / arrow, width=0.004, label=label)
+        top.plot(c[:, 0], c[:, 1], "o", color=colour, ms=3)
+    tips = w.centres[:, [a, b]] + arrow * w.forward[:, [a, b]]
+    top.update_datalim(tips)  # the arrows' tips inside the axes too
+    top.autoscale_view()
+    top.set_aspect("equal", adjustable="datalim")
+    top.set_xlabel(f"{'xyz'[a]} [m]")
+    top.set_ylabel(f"{'xyz'[b]} [m]")
+    top.set_title("keyframe cameras, top view (arrows: viewing direction)", fontsize=10)
+    top.legend(fontsize=8)
+    fig.suptitle("Mapping window (Sec. 3.3): which keyframes are optimised with this one")
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.12, top=0.85, wspace=0.2)
+    return fig
+
+
+def draw_glance(steps, aligned_cm):
+    """A run's steps.txt columns (read_steps) and the per-frame aligned error (N,) or None ->
+    a Figure: the error, the tracking loss and the mapping loss against the frame."""
+    fig = Figure(figsize=(12, 7.5))
+    error, track, mapping = fig.subplots(3, 1, sharex=True)
+    frame = steps["frame"] + 1  # as the per-frame line counts
+    error.plot(frame, steps["dist_cm"], color="tab:blue", label="|t - t_gt| (as printed)")
+    if aligned_cm is not None:
+        rmse = np.sqrt(np.nanmean(aligned_cm ** 2))
+        error.plot(frame, aligned_cm, color="tab:orange",
+                   label=f"after alignment (ATE RMSE {rmse:.2f} cm)")
+    error.set_ylabel("camera error [cm]")
+    error.legend(fontsize=8)
+    track.plot(frame, steps["track_loss"], ".", ms=3, color="tab:green")
+    track.set_ylabel("tracking loss, Eq. (11)")
+    mapped = ~np.isnan(steps["map_loss"])
+    mapping.plot(frame[mapped], steps["map_loss"][mapped], "o-", ms=3, color="tab:purple")
+    mapping.set_ylabel("mapping loss, Eq. (11)")
+    mapping.set_xlabel("frame")
+    for ax in (track, mapping):
+        ax.set_yscale("log")
+    for ax in (error, track, mapping):
+        ax.grid(alpha=0.3)
+    fig.suptitle("The run at a glance: every frame's error and losses")
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.07, top=0.93, hspace=0.12)
+    return fig
+
+
+def model_sizes(cfg, bound, sides=(1, 2, 5, 10, 20, 40)):
+    """SceneModel's parameters on cubes of these sides (m), and a dense grid's of as many
+    channels at this bound's finest geometry cell (M / scene_reso_g) -> (sides, ours, dense)."""
+    bound = np.asarray(bound, dtype=float)
+    cell = np.ptp(bound, 1).max() / cfg.scene_reso_g
+    ours = []
+    for side in sides:
+        model = SceneModel(cfg, [[0, side]] * 3)
+        ours.append(sum(p.numel() for p in model.parameters()))
+    dense = [sum(cfg.basis_dims) * (side / cell) ** 3 for side in sides]
+    return np.array(sides, float), np.array(ours, float), np.array(dense)
+
+
+def draw_model_sizes(sides, ours, dense, cell_cm):
+    """model_sizes' numbers -> a Figure, both axes logarithmic, as the paper's Fig. 7."""
+    fig = Figure(figsize=(6.5, 4.8))
+    ax = fig.subplots()
+    ax.loglog(sides, ours, "o-", color="tab:orange", label="factor grids + decoders (this model)")
+    ax.loglog(sides, dense, "s--", color="0.3",
+              label=f"dense grid, {cell_cm:.1f} cm cells, same channels")
+    ax.set_xlabel("side of a cubic scene [m]")
+    ax.set_ylabel("parameters")
+    ax.set_title("Model size against scene size (Fig. 7)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.12, top=0.92)
+    return fig
+
+
+def figure_of_grids(model, cfg, scene, ids, est):
+    """The factor-grid figure on a slice through the objects: at the height of most upright
+    surface in every eval_every-th view (at its estimated pose)."""
+    axis = up_axis(est)
+    heights = []
+    for n in range(0, len(ids), cfg.eval_every):
+        depth = read_frame(scene, ids[n])[1]
+        c2w = torch.tensor(est[n], dtype=torch.float32)
+        heights.append(upright_heights(depth, c2w, scene.K, axis).numpy())
+    height = slice_height(np.concatenate(heights))
+
+    gt_mesh = None
+    if scene.gt_mesh:
+        gt_mesh = read_ply(scene.gt_mesh)[:2]
+    return draw_factor_slice(factor_slice(model, axis, height, gt_mesh))
+
+
+def figure_of_tracking(model, cfg, K, frame, est, gt, n):
+    """Frame n (colour, depth) tracked again on the final map, from Eq. (12)'s guess and from
+    the previous pose, for 1.5 x the run's iterations; None before frame 2."""
+    if n < 2:
+        return None
+    dev = frame[1].device
+    previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
+    before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
+    starts = {
+        "constant velocity, Eq. (12)": const_velocity(previous, before),
+        "the previous pose": previous,
+    }
+    if gt is not None and not np.isfinite(gt[n]).all():
+        gt = None
+    truth = None if gt is None else gt[n]
+    budget = track_iters(cfg, n)
+    iters = budget + budget // 2  # past the budget: does either start still improve?
+    trace = tracking_trace(model, cfg, K, frame, starts, truth, iters=iters, seed=cfg.seed)
+    return draw_tracking(trace, f"Tracking (Eq. 11-12): frame {n} again on the final map",
+                         budget)
+
+
+def figure_of_window(cfg, scene, ids, est, steps):
+    """The last keyframe's mapping window, from the run's mapped frames (steps.txt) at their
+    estimated poses; None with fewer than two keyframes."""
+    mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
+    if len(mapped) < 2:
+        return None
+    keyframes = read_keyframes(scene, ids, est, mapped)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    w = window_choice(cfg, scene.K, keyframes, [ids[n] for n in mapped], gen)
+    return draw_window(w, up_axis(est), cfg.map_window)
+
+
+def glance_errors(est, gt):
+    """Each frame's aligned error (N,) in cm, nan where the ground truth is not finite; None
+    without ground truth."""
+    if gt is None:
+        return None
+    ok = np.isfinite(gt).all((1, 2))
+    errors = np.full(len(est), np.nan)
+    errors[ok] = aligned_errors(est[ok, :3, 3], gt[ok, :3, 3])
+    return errors
+
+
+def middle_frame(scene, ids):
+    """The position in ids nearest the middle whose frame has depth, from 2 on where there
+    are 3 frames (tracking's Eq. (12) needs two before); the first frame has depth."""
+    first = min(2, len(ids) - 1)
+    middle = len(ids) // 2
+    for gap in range(len(ids)):
+        for n in (middle - gap, middle + gap):
+            if first <= n < len(ids) and (read_frame(scene, ids[n])[1] > 0).any():
+                return n
+    return 0
+
+
+def write_figures(model, cfg, scene, ids, est, out_dir):
+    """The six figures of the run in out_dir (its map, poses est (N, 4, 4) of frames ids, and
+    steps.txt) -> figures/*.png. The map is read, never changed."""
+    dev = next(model.parameters()).device
+    gen = torch.Generator(dev).manual_seed(cfg.seed)
+    steps = read_steps(os.path.join(out_dir, "steps.txt"))
+    gt = None
+    if scene.poses is not None:
+        gt = scene.poses[ids]
+    n = middle_frame(scene, ids)  # the ray's and the tracked frame
+    colour, depth = (t.to(dev) for t in read_frame(scene, ids[n]))
+    c2w = torch.tensor(est[n], dtype=torch.float32, device=dev)
+
+    figures = {
+        "factor_grids": figure_of_grids(model, cfg, scene, ids, est),
+        "ray": draw_ray(ray_profile(model, cfg, scene.K, depth, c2w, central_pixel(depth), gen),
+                        f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands"),
+        "tracking": figure_of_tracking(model, cfg, scene.K, (colour, depth), est, gt, n),
+        "window": figure_of_window(cfg, scene, ids, est, steps),
+        "glance": draw_glance(steps, glance_errors(est, gt)),
+        "model_size": draw_model_sizes(*model_sizes(cfg, scene.bound),
+                                       100 * np.ptp(scene.bound, 1).max() / cfg.scene_reso_g),
+    }
+    drawn = {name: fig for name, fig in figures.items() if fig is not None}
+    for name, fig in drawn.items():
+        save_figure(fig, os.path.join(out_dir, "figures", f"{name}.png"), cfg.picture_dpi)
+    return list(drawn)
 
 
 # %% ---- Running a scene, and the command line ----
@@ -1300,9 +2020,29 @@ def device_frames(scene, ids, device):
         yield colour.to(device), depth.to(device)
 
 
+def speed_metrics(cfg, steps, wall):
+    """ms per tracking and mapping iteration and frames per second of a run's Steps."""
+    track_s = sum(step.track_s for step in steps)
+    map_s = sum(step.map_s for step in steps)
+    track_n = 0
+    map_n = 0
+    for n, step in enumerate(steps):
+        if step.track_loss is not None:
+            track_n += track_iters(cfg, n)
+        if step.map_loss is not None:
+            map_n += cfg.map_iters_first if n == 0 else cfg.map_iters
+    return {
+        "wall_s": wall,
+        "fps": len(steps) / wall,
+        "track_ms_per_iter": 1e3 * track_s / max(track_n, 1),
+        "map_ms_per_iter": 1e3 * map_s / max(map_n, 1),
+    }
+
+
 def run(cfg, scene, out_dir, log=print):
-    """The SLAM loop over a prepared scene, writing traj_est.txt as it goes and a line a frame.
-    Returns the metrics dict, the model and the estimated poses (N, 4, 4)."""
+    """The SLAM loop over a prepared scene, writing traj_est.txt and steps.txt (a line a frame,
+    flushed: an interrupted run keeps what it did) and printing a line a frame. Returns the
+    metrics dict, the model and the estimated poses (N, 4, 4)."""
     device = pick_device(cfg.device)
     ids = frame_ids(cfg, scene)
     torch.manual_seed(cfg.seed)  # the decoders' initialisation
@@ -1321,40 +2061,28 @@ def run(cfg, scene, out_dir, log=print):
                  depth_scale=scene.depth_scale)
 
     est = []
-    seconds = {"track": 0.0, "map": 0.0}
-    iters = {"track": 0, "map": 0}
+    done = []
     start = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "traj_est.txt"), "w") as traj:
+    traj = open(os.path.join(out_dir, "traj_est.txt"), "w")
+    lines = open(os.path.join(out_dir, "steps.txt"), "w")
+    lines.write(STEPS_HEADER)
+    with traj, lines:
         for n, step in enumerate(steps):
             est.append(step.pose.cpu().double().numpy())
-            traj.write(tum_line(scene.timestamps[ids[n]], est[-1]) + "\n")
-            traj.flush()  # an interrupted run keeps what it did
-
-            seconds["track"] += step.track_s
-            seconds["map"] += step.map_s
-            if step.track_loss is not None:
-                iters["track"] += track_iters(cfg, n)
-            if step.map_loss is not None:
-                iters["map"] += cfg.map_iters_first if n == 0 else cfg.map_iters
-
+            done.append(step)
             dist = np.nan
             if gt is not None:
-                gap = est[-1][:3, 3] - gt[n, :3, 3]
-                dist = 100 * np.linalg.norm(gap)
+                dist = 100 * np.linalg.norm(est[-1][:3, 3] - gt[n, :3, 3])
+            traj.write(tum_line(scene.timestamps[ids[n]], est[-1]) + "\n")
+            lines.write(step_line(n, step, dist) + "\n")
+            traj.flush()  # an interrupted run keeps what it did
+            lines.flush()
             log(frame_line(n, len(ids), step, dist))
 
-    wall = time.perf_counter() - start
     est = np.stack(est)
-    metrics = {
-        "n_frames": len(ids),
-        "n_params": n_params,
-        "n_params_2e20": n_params / 2 ** 20,
-        "wall_s": wall,
-        "fps": len(ids) / wall,
-        "track_ms_per_iter": 1e3 * seconds["track"] / max(iters["track"], 1),
-        "map_ms_per_iter": 1e3 * seconds["map"] / max(iters["map"], 1),
-    }
+    metrics = {"n_frames": len(ids), "n_params": n_params, "n_params_2e20": n_params / 2 ** 20}
+    metrics.update(speed_metrics(cfg, done, time.perf_counter() - start))
     if gt is not None:  # traj_gt.txt and the ATE over the frames with finite ground truth
         ok = write_traj_gt(os.path.join(out_dir, "traj_gt.txt"), scene, ids)
         metrics.update(ate(est[ok, :3, 3], gt[ok, :3, 3]))
@@ -1484,16 +2212,27 @@ def main(argv=None):
 
         views = len(range(0, len(est), cfg.eval_every))
         print(f"reconstruction: the mesh at {cfg.mesh_voxel} m, {views} views re-rendered")
-        m.update(reconstruct(cfg, scene, frame_ids(cfg, scene), model, est, out))
+        ids = frame_ids(cfg, scene)
+        m.update(reconstruct(cfg, scene, ids, model, est, out))
         m["wall_s"] = time.perf_counter() - start  # tracking, mapping and the outputs
+        write_json(os.path.join(out, "metrics.json"), m)
+        drawn = write_figures(model, cfg, scene, ids, est, out)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    write_json(os.path.join(out, "metrics.json"), m)
+    print(f"figures: {', '.join(drawn)} in {out}/figures/")
     print(summary(m, scene.name, out))
     return 0
 
 
-if __name__ == "__main__":
+def run_as_a_program():
+    """True when Python runs this file as a program (python dfslam.py ..., or IPython's %run),
+    whose command line sys.argv holds. A Jupyter kernel also runs a notebook's cells as
+    __main__, but with the kernel's own command line and no __file__, or another file's."""
+    here = globals().get("__file__")
+    return here is not None and os.path.abspath(sys.argv[0]) == os.path.abspath(here)
+
+
+if __name__ == "__main__" and run_as_a_program():
     sys.exit(main())

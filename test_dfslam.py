@@ -28,6 +28,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 TINY = os.path.join(HERE, "data", "tiny")
 ROOM0 = [[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]]  # the authors' Replica room0 bound (m)
 K_SMALL = (50.0, 50.0, 31.5, 23.5)  # a 64 x 48 camera
+FIGURES = sorted(["factor_grids", "ray", "tracking", "window", "glance", "model_size"])
 
 
 # ---- fixtures and the slow, obvious versions -------------------------------------------------
@@ -329,6 +330,20 @@ def test_sample_z_covers_the_ray_and_the_surface():
     assert (z <= 1.2 * D[:, None]).all()
     near = ((z - D[:, None]).abs() <= 1.5 * 0.06).sum(-1)
     assert (near >= 8).all()
+
+def test_surface_samples_span_exactly_d_plus_minus_halfwidth_tr_and_jitter_keeps_the_order():
+    """z_nodes: n_strat evenly over [0, far D], then n_surf evenly over D +- halfwidth tr; each
+    sample of sample_z stays between its node's neighbours' midpoints, so the order holds."""
+    D = torch.tensor([0.8, 2.0, 3.5])
+    args = dict(n_strat=5, n_surf=4, far=1.2, halfwidth=1.5, tr=0.06)
+    nodes = dfslam.z_nodes(D, **args)
+    strat = 1.2 * D[:, None] * torch.tensor([0, 0.25, 0.5, 0.75, 1])
+    surf = D[:, None] + 0.09 * torch.tensor([-1, -1 / 3, 1 / 3, 1])
+    torch.testing.assert_close(nodes, torch.cat([strat, surf], -1))
+    z = dfslam.sample_z(D, **args, gen=torch.Generator().manual_seed(0))
+    s = nodes.sort(-1).values
+    mids = (s[:, 1:] + s[:, :-1]) / 2
+    assert (z[:, 1:] >= mids - 1e-6).all() and (z[:, :-1] <= mids + 1e-6).all()
 
 
 @pytest.mark.parametrize("far", [1.2, 2.0])
@@ -1051,6 +1066,33 @@ def test_joint_pose_refinement_starts_once_more_than_joint_after_keyframes_exist
     assert held[4:] == [1, 1]  # 4 and 5 keyframes exist: joint refinement
     assert [c["iters"] for c in calls] == [cfg.map_iters_first] + [cfg.map_iters] * 5
 
+def test_refined_window_poses_are_written_back_and_the_next_window_starts_from_them(
+        tiny_model, spy):
+    """map_keyframe keeps map_window's refined poses in its keyframes, so the next call's
+    window hands map_window those poses, not the ones the keyframes were made with."""
+    scene, cfg, model = tiny_model
+    colour, depth, T = tiny_frame(scene, 1)
+    nudge = torch.eye(4)
+    nudge[0, 3] = 0.01  # 1 cm
+
+    given = []  # the poses each window starts from, as map_window receives them
+
+    def refine(model, cfg, K, frames, gen, *, iters, n_fixed):
+        given.append([f.c2w[0, 3].item() for f in frames])
+        return torch.stack([nudge @ f.c2w for f in frames]), 0.0  # 1 cm along world x
+    spy("map_window", refine)
+    keyframes = []
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        frame = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
+        dfslam.map_keyframe(model, cfg, scene.K, keyframes, frame, g)
+    assert [len(x) for x in given] == [1, 2, 3]
+    given = given[2]  # the third window's
+    moved = [x - T[0, 3].item() for x in given]
+    assert moved == pytest.approx([0.02, 0.01, 0.0], abs=1e-6)  # refined twice, once, new
+    kept = [kf.c2w[0, 3].item() - T[0, 3].item() for kf in keyframes]
+    assert kept == pytest.approx([0.03, 0.02, 0.01], abs=1e-6)
+
 
 def test_map_window_draws_each_frames_own_measurements(tiny_model, spy):
     """What map_window hands the loss for each ray is that frame's colour and depth at that
@@ -1456,6 +1498,21 @@ def test_ate_is_zero_after_a_rigid_motion_and_measures_noise():
     offset[1::2, 0] = -0.01
     assert abs(dfslam.ate(gt + offset, gt)["ate_rmse_cm"] - 1.0) < 0.01
 
+def test_ate_rmse_is_the_root_of_the_mean_square_not_the_mean():
+    """Four cameras 1 cm off and four 3 cm off, out of the plane in a pattern the rigid fit
+    cannot absorb: RMSE sqrt(5) = 2.236 cm, mean 2, median 2, max 3."""
+    corners = np.array([[-1.0, -1, 0], [1, -1, 0], [-1, 1, 0], [1, 1, 0]])
+    gt = np.concatenate([0.5 * corners, corners])
+    est = gt.copy()
+    est[:, 2] = np.array([1, -1, -1, 1, 3, -3, -3, 3]) / 100
+    R, t = dfslam.align_rigid(est, gt)
+    assert np.allclose(R, np.eye(3)) and np.allclose(t, 0)  # nothing to align
+    m = dfslam.ate(est, gt)
+    assert m["ate_rmse_cm"] == pytest.approx(math.sqrt(5))
+    assert m["ate_mean_cm"] == pytest.approx(2.0)
+    assert m["ate_median_cm"] == pytest.approx(2.0)
+    assert m["ate_max_cm"] == pytest.approx(3.0)
+
 
 def test_the_alignment_of_a_planar_trajectory_is_a_rotation_not_a_reflection():
     """A ground robot's path lies in a plane: the fit's cross-covariance has rank 2, and the
@@ -1590,7 +1647,7 @@ def write_other_ply(path):
 
 
 def test_ply_write_read_round_trip_and_other_binary_layouts(tmp_path):
-    read_ply = data_script("evaluate").read_ply
+    read_ply = dfslam.read_ply
     rng = np.random.default_rng(0)
     verts = rng.normal(size=(50, 3)).astype(np.float32)
     faces = rng.integers(0, 50, size=(80, 3))
@@ -1621,19 +1678,211 @@ def test_ply_write_read_round_trip_and_other_binary_layouts(tmp_path):
         read_ply(tmp_path / "a.ply")
 
 
-def test_a_view_picture_puts_input_rendering_and_error_side_by_side():
+def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
+        tmp_path, spy):
+    """rerender_views, its rendering faked: colour off by 0.1 everywhere (MSE 0.01 -> 20 dB),
+    depth off by 2 cm; pixels without depth count in neither."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "eval_every": 1, "n_pictures": 1})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+
+    def off(model, cfg, K, c2w, depth, gen):
+        colour = torch.full((*depth.shape, 3), 0.5)
+        return colour, depth + 0.02
+
+    read_frame = dfslam.read_frame
+
+    def grey(scene, i):
+        colour, depth = read_frame(scene, i)
+        depth[:10] = 0  # no depth: left out
+        return torch.full_like(colour, 0.4), depth
+    spy("render_image", off)
+    spy("read_frame", grey)
+    ids = [0, 1]
+    est = scene.poses[ids]
+    model = torch.nn.Linear(1, 1)  # only its device is read
+    metrics = dfslam.rerender_views(model, cfg, scene, ids, est, str(tmp_path))
+    assert metrics["psnr_db"] == pytest.approx(20.0, abs=1e-4)
+    assert metrics["depth_l1_cm"] == pytest.approx(2.0, abs=1e-4)
+
+
+# ---- Figures: each equation at work ----------------------------------------------------------
+def test_a_view_figure_shows_input_rendering_and_their_errors():
     H, W = 6, 8
     colour = np.full((H, W, 3), 0.5)
     rgb = colour.copy()
-    rgb[0, 0] = 0.0  # one pixel off by 0.5: error x 4 saturates the colour map
+    rgb[0, 0] = 0.0  # one pixel off by 0.5
     depth = np.full((H, W), 2.0)
-    picture = dfslam.view_picture(colour, rgb, depth, depth, 0.06, width=50)
-    k = -(-50 // (3 * W))  # whole pixels: 3
-    assert picture.shape == (2 * H * k, 3 * W * k, 3)
-    assert picture.dtype == np.uint8
-    error = picture[:H * k, 2 * W * k:]  # top right: the colour error
-    assert (error[0, 0] == dfslam.COLOUR_STOPS[-1]).all()
-    assert (error[-1, -1] == dfslam.COLOUR_STOPS[0]).all()
+    depth[5, 7] = 0  # no depth: blank in the depth panels
+    d_hat = depth + 0.03
+    fig = dfslam.draw_view(colour, rgb, depth, d_hat, 0.06, frame=4)
+    panels = [ax for ax in fig.axes if ax.images and ax.get_title()]
+    shown = {ax.get_title(): ax.images[0] for ax in panels}
+    assert len(shown) == 6
+    error = shown["|colour error| (mean of R, G, B)"].get_array()
+    assert error[0, 0] == pytest.approx(0.5) and error[1, 1] == 0
+    depth_error = shown["|depth error| [cm]"]
+    assert np.ma.getdata(depth_error.get_array())[0, 0] == pytest.approx(3.0)
+    assert np.isnan(np.ma.getdata(depth_error.get_array())[5, 7])
+    assert depth_error.get_clim() == (0, pytest.approx(12.0))  # 2 tr in cm
+    assert len(fig.axes) == 6 + 4  # four colour bars: errors and depths
+
+
+def test_the_ray_figure_is_eq_2_to_4_of_the_samples_training_draws(tiny_model):
+    """ray_profile's samples are those render_pixels draws with the same generator; its
+    weights are sdf_to_weights of its s, alpha * transmittance, and sum as Eq. (3) says
+    (1 - prod (1 - alpha), up to the 1e-10 guard); its bands are sample_masks'."""
+    scene, cfg, model = tiny_model
+    colour, depth, T = tiny_frame(scene, 0)
+    u, v = dfslam.central_pixel(depth)
+    assert depth[v, u] > 0
+    r = dfslam.ray_profile(model, cfg, scene.K, depth, T, (u, v), torch.Generator().manual_seed(3))
+    uv = torch.tensor([[u, v]], dtype=torch.float32)
+    rays_o, rays_d = dfslam.pixel_rays(uv, scene.K, T[None])
+    with torch.no_grad():
+        _, d_hat, sdf, z = dfslam.render_pixels(model, cfg, rays_o, rays_d, depth[v, u][None],
+                                                torch.Generator().manual_seed(3))
+    assert np.array_equal(r.z, z[0].numpy()) and np.array_equal(r.sdf, sdf[0].numpy())
+    weights = dfslam.sdf_to_weights(torch.tensor(r.sdf)[None], cfg.beta)[0].numpy()
+    assert np.array_equal(r.weights, weights)
+    assert np.allclose(r.weights, r.alpha * r.trans)
+    assert r.trans[0] == 1
+    assert r.weights.sum() == pytest.approx(1 - np.prod(1 - r.alpha), abs=1e-6)  # Eq. (3)
+    assert r.depth == pytest.approx((r.weights * r.z).sum(), rel=1e-6)  # Eq. (4)
+    assert r.depth == pytest.approx(d_hat.item(), rel=1e-6)
+    nodes = dfslam.z_nodes(depth[v, u][None], n_strat=cfg.n_strat, n_surf=cfg.n_surf,
+                           far=cfg.strat_far, halfwidth=cfg.surf_halfwidth, tr=cfg.tr)[0]
+    surface_nodes = nodes.sort().values.numpy()[r.surface]  # the samples jittered from them
+    assert np.allclose(surface_nodes, nodes[cfg.n_strat:].numpy())
+    bands = dfslam.sample_masks(z, depth[v, u][None], tr=cfg.tr, centre_band=cfg.centre_band)
+    for mine, theirs in zip((r.free, r.centre, r.tail), bands):
+        assert np.array_equal(mine, theirs[0].numpy())
+
+
+def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tracks(tiny_model):
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 2)
+    start = gt.clone()
+    start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
+    starts = {"a guess": start, "the truth": gt}
+    trace = dfslam.tracking_trace(model, cfg, scene.K, (colour, depth), starts, gt.numpy(),
+                                  iters=6, seed=5)
+    assert trace.loss.shape == trace.trans_cm.shape == (2, 6)
+    assert (trace.kept == trace.loss.argmin(1)).all()
+    for k, T_init in enumerate(starts.values()):
+        T, loss = dfslam.track(model, cfg, scene.K, colour, depth, T_init,
+                               torch.Generator().manual_seed(5), iters=6)
+        kept = trace.kept[k]
+        assert loss == pytest.approx(trace.loss[k, kept])
+        best = dfslam.orthonormalize(torch.tensor(trace.poses[k, kept]).float())
+        torch.testing.assert_close(T, best)
+    assert trace.trans_cm[0, 0] == pytest.approx(100 * math.sqrt(0.01 ** 2 * 2 + 0.005 ** 2),
+                                                 rel=1e-4)
+    assert trace.rot_deg[1, 0] == pytest.approx(0, abs=0.05)  # from the truth: arccos(~1)
+
+
+def test_the_window_figure_shows_the_window_map_keyframe_chooses(tiny_model, spy):
+    scene, cfg, model = tiny_model
+    keyframes = []
+    for i in (0, 4, 8, 12, 16):
+        colour, depth, T = tiny_frame(scene, i)
+        keyframes.append(dfslam.make_keyframe(colour, depth, T, scene.depth_scale))
+    cfg = dataclasses.replace(cfg, map_window=4)
+    w = dfslam.window_choice(cfg, scene.K, keyframes, [0, 4, 8, 12, 16],
+                             torch.Generator().manual_seed(1))
+    assert w.window == dfslam.select_window(torch.tensor(w.overlap), 4)
+    assert len(w.window) == 3 and w.window[-1] == 3  # 2 co-visible + the last keyframe
+
+    def keep(model, cfg, K, frames, gen, *, iters, n_fixed):
+        return torch.stack([f.c2w for f in frames]), 0.0
+    calls = spy("map_window", keep)
+    dfslam.map_keyframe(model, cfg, scene.K, keyframes[:-1], keyframes[-1],
+                        torch.Generator().manual_seed(1))
+    chosen = calls[0]["frames"][:-1]
+    assert [[kf is f for kf in keyframes].index(True) for f in chosen] == w.window
+    assert np.allclose(w.centres[-1], keyframes[-1].c2w[:3, 3].numpy())
+
+
+def test_the_slice_height_finds_the_objects_and_the_mesh_section_lies_on_the_mesh():
+    rng = np.random.default_rng(0)
+    walls = rng.uniform(0, 2.4, 5000)  # upright surface at every height
+    objects = rng.uniform(0.42, 0.46, 400)  # and some more at 0.42-0.46 m
+    assert dfslam.slice_height(np.concatenate([walls, objects])) == pytest.approx(0.44, abs=0.03)
+
+    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    segments = dfslam.mesh_section(verts, faces, 2, 0.3)  # (M, 2, 3)
+    assert len(segments) > 100
+    assert np.allclose(segments[..., 2], 0.3)
+    ends = segments.reshape(-1, 3)
+    nearest = cKDTree(verts).query(ends)[0]
+    assert nearest.max() < 0.03  # on the mesh's edges: within an edge of a vertex (2 cm voxels)
+
+
+def test_upright_heights_keep_walls_and_drop_floors():
+    K = (50.0, 50.0, 31.5, 23.5)
+    depth = torch.full((48, 64), 2.0)
+    looking_down = torch.tensor([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
+    looking_level = torch.tensor([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
+    looking_down[:3, :3] = torch.tensor([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # z forward: -up
+    assert dfslam.up_axis(looking_level[None].numpy()) == 2
+    floor = dfslam.upright_heights(depth, looking_down, K, 2)
+    wall = dfslam.upright_heights(depth, looking_level, K, 2)
+    assert len(floor) == 0
+    assert len(wall) == 47 * 63
+    assert wall.min() > 1.5 - 24 / 50 * 2 - 1e-4 and wall.max() < 1.5 + 24 / 50 * 2
+
+
+def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
+    scene, cfg, model = tiny_model
+    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    g = dfslam.factor_slice(model, 2, 0.45, (verts, faces), pixels=40)
+    assert g.axes == (0, 1)
+    n_b, n_a = g.sdf.shape
+    assert n_a == 40 and n_b == round(40 * 2.8 / 3.4)
+    assert np.allclose(g.feature, g.basis_fine * g.coeff)
+    assert g.channels == (3, 17)  # the last channel of level 0 and of level 5
+    x = torch.tensor([[g.extent[0] + 3.4 / 80, g.extent[2] + 3.4 / 80, 0.45]])
+    with torch.no_grad():
+        assert g.sdf[0, 0] == pytest.approx(model.sdf(x).item(), abs=1e-5)
+        assert g.basis_coarse[0, 0] == pytest.approx(model.geo.basis_features(x)[0, 3].item(),
+                                                     abs=1e-5)
+    assert g.periods == pytest.approx((model.geo.periods[0].item(), model.geo.periods[-1].item()))
+    assert g.section.shape[1:] == (2, 2)
+
+
+def test_the_model_size_curve_is_scene_models_count_and_a_dense_grids_grows_cubically():
+    cfg = small_cfg()
+    sides, ours, dense = dfslam.model_sizes(cfg, [[0, 3.2], [0, 2], [0, 1]], sides=(1, 4, 16))
+    for side, n in zip(sides, ours):
+        assert n == n_params(dfslam.SceneModel(cfg, [[0, side]] * 3))
+    assert len(set(ours)) == 1  # Fig. 7: the same at every size
+    cell = 3.2 / cfg.scene_reso_g
+    assert dense == pytest.approx([18 * (s / cell) ** 3 for s in sides])
+
+
+def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
+    path = tmp_path / "steps.txt"
+    steps = [dfslam.Step(torch.eye(4), None, 0.25, 0.0, 1.5),
+             dfslam.Step(torch.eye(4), 0.125, None, 0.02, 0.0)]
+    with open(path, "w") as f:
+        f.write(dfslam.STEPS_HEADER)
+        for n, step in enumerate(steps):
+            f.write(dfslam.step_line(n, step, 0.5 * n) + "\n")
+    columns = dfslam.read_steps(str(path))
+    assert list(columns["frame"]) == [0, 1]
+    assert np.isnan(columns["track_loss"][0]) and columns["track_loss"][1] == 0.125
+    assert columns["map_loss"][0] == 0.25 and np.isnan(columns["map_loss"][1])
+    assert list(columns["track_ms"]) == [0, 20] and list(columns["map_ms"]) == [1500, 0]
+    assert list(columns["dist_cm"]) == [0, 0.5]
+
+
+def test_a_figure_drawn_twice_is_the_same_png(tmp_path):
+    r = dfslam.RayProfile(*[np.linspace(0, 1, 5)] * 6, *[np.ones(5, bool)] * 3, 0.5, 0.5, 0.06,
+                          0.4)
+    for name in ("a", "b"):
+        dfslam.save_figure(dfslam.draw_ray(r, "a ray"), str(tmp_path / f"{name}.png"), 50)
+    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+    assert b"tIME" not in (tmp_path / "a.png").read_bytes()  # no timestamp chunk
 
 
 def test_slow_end_to_end_tiny_tracks_under_1cm_and_writes_its_outputs(tiny_run):
@@ -1648,6 +1897,14 @@ def test_slow_end_to_end_tiny_tracks_under_1cm_and_writes_its_outputs(tiny_run):
     assert len(open(os.path.join(out, "traj_gt.txt")).read().splitlines()) == 40
     for name in ("mesh.ply", "trajectory.png", "map.pt", "view_000000.png", "config.json"):
         assert os.path.getsize(os.path.join(out, name)) > 0
+    figures = sorted(os.listdir(os.path.join(out, "figures")))
+    assert figures == [f"{name}.png" for name in FIGURES]
+    steps = dfslam.read_steps(os.path.join(out, "steps.txt"))
+    mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
+    assert list(mapped) == list(range(0, 40, 4)) + [39]  # every 4th frame and the last
+    est = np.loadtxt(os.path.join(out, "traj_est.txt"))[:, 1:4]
+    gap = 100 * np.linalg.norm(est - scene.poses[:, :3, 3], axis=1)
+    assert np.allclose(steps["dist_cm"], gap, atol=1e-4)  # the printed |t - t_gt|
     assert metrics["depth_l1_cm"] < 2
     assert metrics["psnr_db"] > 25
 
@@ -1701,6 +1958,9 @@ def test_slow_command_line_is_deterministic_and_writes_outputs(tmp_path, capsys)
     b = (tmp_path / "b" / "traj_est.txt").read_bytes()
     assert a == b
     assert len(a.splitlines()) == 5
+    for name in FIGURES:  # the same run draws the same figures, byte for byte
+        a = (tmp_path / "a" / "figures" / f"{name}.png").read_bytes()
+        assert a == (tmp_path / "b" / "figures" / f"{name}.png").read_bytes()
     printed = capsys.readouterr().out.splitlines()
     assert sum(line.startswith("frame ") for line in printed) == 10  # a line a frame, twice
     assert max(len(line) for line in printed if line.startswith("frame ")) <= 100
@@ -1792,7 +2052,7 @@ def test_each_cell_pasted_in_order_uses_only_what_the_cells_above_define():
     with open(dfslam.__file__) as f:
         source = f.read()
     cells = source.split("\n# %% ----")
-    assert len(cells) == 14
+    assert len(cells) == 15
     top_level = {name for name in vars(dfslam) if not name.startswith("__")}
     namespace = {"__name__": "notebook"}
     for k, cell in enumerate(cells):
@@ -1806,6 +2066,40 @@ def test_each_cell_pasted_in_order_uses_only_what_the_cells_above_define():
                 if inspect.isfunction(fn) and fn.__code__.co_filename == filename:
                     later = (code_names(fn.__code__) & top_level) - set(namespace)
                     assert not later, (fn.__name__, later)
+
+def readme_python(heading):
+    """The first python code block after a README heading."""
+    text = open(os.path.join(HERE, "README.md")).read()
+    after = text.split(f"\n## {heading}\n", 1)[1]
+    return after.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippet(tmp_path):
+    """jupytext opens dfslam.py as a notebook of its # %% cells; a real IPython kernel runs
+    them all (the last one must not parse the kernel's command line), then the README's
+    notebook snippet, then a figure of its run, each shown inline."""
+    jupytext = pytest.importorskip("jupytext")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    import nbformat
+
+    for name in ("dfslam.py", "data"):  # a folder as the README's user has, writing to tmp
+        os.symlink(os.path.join(HERE, name), tmp_path / name)
+    notebook = jupytext.read(os.path.join(HERE, "dfslam.py"))
+    n_cells = len(notebook.cells)
+    assert n_cells >= 15
+    notebook.cells.append(nbformat.v4.new_code_cell(readme_python("In a notebook")))
+    glance = 'dfslam.draw_glance(dfslam.read_steps("out/nb/steps.txt"), None)'
+    notebook.cells.append(nbformat.v4.new_code_cell(glance))
+    client = nbclient.NotebookClient(notebook, kernel_name="python3", timeout=600,
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()  # raises CellExecutionError, naming the cell, if any cell fails
+
+    def images(cell):
+        return [o for o in cell.outputs if "image/png" in o.get("data", {})]
+    assert all(not images(cell) for cell in notebook.cells[:n_cells])  # the file draws nothing
+    assert images(notebook.cells[-2]) and images(notebook.cells[-1])
+    assert sorted(os.listdir(tmp_path / "out" / "nb" / "figures")) == [f"{n}.png" for n in FIGURES]
 
 
 def test_loss_weights_from_scene_json_as_a_list_or_by_name():
@@ -2134,6 +2428,23 @@ def test_tum_bound_from_every_frame_at_the_ground_truth_poses(tmp_path, capsys):
     (tmp_path / "rec" / "groundtruth.txt").unlink()
     prepare.convert([str(tmp_path / "rec"), str(tmp_path / "no_gt")])
     assert "bound" not in json.loads((tmp_path / "no_gt" / "scene.json").read_text())
+
+def test_tum_back_projection_for_the_bound_uses_fx_for_columns_and_fy_for_rows(tmp_path):
+    """surface_points against a pixel-by-pixel back-projection, with fx far from fy (fr1's
+    differ by 0.8 px; here by 300, so that a swap cannot hide)."""
+    prepare = data_script("prepare_tum")
+    depth = np.zeros((6, 8), np.uint16)
+    depth[1, 2] = 5000  # 1 m at TUM's scale
+    depth[4, 6] = 12500  # 2.5 m
+    iio.imwrite(tmp_path / "d.png", depth)
+    camera = prepare.Camera(None, (300.0, 600.0, 3.5, 2.5), None, 5000.0, None)
+    c2w = np.eye(4)
+    c2w[:3, 3] = [1, 2, 3]
+    points = prepare.surface_points(str(tmp_path / "d.png"), c2w, camera, every=1)
+    expected = []
+    for v, u, z in ((1, 2, 1.0), (4, 6, 2.5)):
+        expected.append([(u - 3.5) / 300 * z + 1, (v - 2.5) / 600 * z + 2, z + 3])
+    assert np.allclose(points, expected)
 
 
 # ---- real frames: three of TUM RGB-D fr1/rpy (data/freiburg1_rpy, CC BY 4.0) ------------------

@@ -29,52 +29,7 @@ import dfslam  # noqa: E402  (dfslam.py sits one folder up)
 
 need = dfslam.need
 
-PLY_TYPES = dict(  # PLY's type names; numpy's own (int8, float32, ...) are allowed too
-    char="i1",
-    uchar="u1",
-    short="i2",
-    ushort="u2",
-    int="i4",
-    uint="u4",
-    float="f4",
-    double="f8",
-)
-
-
-def ply_dtype(name):
-    """A PLY property type -> a little-endian numpy type string."""
-    if name in PLY_TYPES:
-        return "<" + PLY_TYPES[name]
-    return "<" + np.dtype(name).str[1:]
-
-
-def read_ply(path):
-    """Vertices (V, 3), triangles (F, 3), colours (V, 3) or None of a binary little-endian PLY
-    (a vertex element of scalar properties, then a face element of one list property)."""
-    try:
-        with open(path, "rb") as fh:
-            head, _, body = fh.read().partition(b"end_header\n")
-    except OSError as e:
-        raise dfslam.InputError(f"{path}: {e.strerror}") from None
-    words = [line.split() for line in head.decode("ascii", "replace").splitlines()]
-    need(["format", "binary_little_endian", "1.0"] in words,
-         f"{path}: not a binary little-endian PLY (MeshLab can convert it)")
-    try:
-        counts = {w[1]: int(w[2]) for w in words if w[:1] == ["element"]}
-        props = [w[1:] for w in words if w[:1] == ["property"]]
-        vertex_type = [(name, ply_dtype(kind)) for kind, name in props[:-1]]
-        count_type, index_type = props[-1][1], props[-1][2]  # 'list uchar int vertex_indices'
-        face_type = [("n", ply_dtype(count_type)), ("i", ply_dtype(index_type), 3)]
-        v = np.frombuffer(body, vertex_type, counts["vertex"])
-        f = np.frombuffer(body, face_type, counts["face"], v.nbytes)["i"]
-    except (KeyError, IndexError, TypeError, ValueError) as e:
-        raise dfslam.InputError(f"{path}: not a triangle mesh this reader knows ({e})") from None
-
-    verts = np.stack([v[c] for c in "xyz"], 1).astype(float)
-    colours = None
-    if "red" in v.dtype.names:
-        colours = np.stack([v[c] for c in ("red", "green", "blue")], 1)
-    return verts, f.astype(np.int64), colours
+read_ply = dfslam.read_ply  # the reader beside dfslam.write_ply
 
 
 def sample_surface(verts, faces, n, seed):
