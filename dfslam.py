@@ -1398,9 +1398,16 @@ def upright_heights(depth, c2w, K, axis):
     (its normal, from the next pixels' points, within 45 degrees of horizontal) -> (P,)."""
     points = view_points(depth, c2w, K)
     corner = points[:-1, :-1]  # (H - 1, W - 1, 3)
-    normal = torch.linalg.cross(points[:-1, 1:] - corner, points[1:, :-1] - corner)
-    measured = (depth[:-1, :-1] > 0) & (depth[:-1, 1:] > 0) & (depth[1:, :-1] > 0)
-    upright = normal[..., axis].abs() < math.sqrt(0.5) * normal.norm(dim=-1)
+    along_u = points[:-1, 1:] - corner
+    along_v = points[1:, :-1] - corner
+    normal = torch.linalg.cross(along_u, along_v)  # (H - 1, W - 1, 3)
+    here = depth[:-1, :-1] > 0
+    right = depth[:-1, 1:] > 0
+    below = depth[1:, :-1] > 0
+    measured = here & right & below  # all three points measured
+
+    vertical = normal[..., axis].abs()
+    upright = vertical < math.sqrt(0.5) * normal.norm(dim=-1)  # cos 45 degrees
     return corner[measured & upright][:, axis]
 
 
@@ -1482,7 +1489,7 @@ def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
     periods = grids.periods.tolist()
     return GridSlice(
         axes=(a, b),
-        extent=(bound[a, 0], bound[a, 1], bound[b, 0], bound[b, 1]),
+        extent=(*bound[a], *bound[b]),
         height=height,
         channels=(coarse, fine),
         periods=(periods[0], periods[-1]),
@@ -1529,14 +1536,21 @@ def draw_factor_slice(g):
     mark_tiles(axes[0, 1], g.extent, origin, g.periods[1])
 
     sdf_ax = axes[1, 1]
-    shown = sdf_ax.imshow(g.sdf.clip(-1, 1), extent=g.extent, origin="lower", cmap="RdBu",
-                          vmin=-1, vmax=1)
+    shown = sdf_ax.imshow(
+        g.sdf.clip(-1, 1),
+        extent=g.extent,
+        origin="lower",
+        cmap="RdBu",
+        vmin=-1,
+        vmax=1,
+    )
     fig.colorbar(shown, ax=sdf_ax, fraction=0.046, pad=0.03)
     sdf_ax.set_title("s(x) = MLP_g(f_g(x)) [tr], Eq. (1)\nzero level black", fontsize=10)
     level_ax = axes[1, 2]
     level_ax.set_title("zero level of s against the ground truth", fontsize=10)
     for ax in (sdf_ax, level_ax):
-        ax.contour(g.sdf, levels=[0], extent=g.extent, colors="black", linewidths=1)
+        zero = dict(levels=[0], colors="black", linewidths=1)
+        ax.contour(g.sdf, extent=g.extent, **zero)
     if g.section is not None:
         level_ax.add_collection(LineCollection(g.section, colors="tab:orange", linewidths=1,
                                                label="ground-truth mesh"))
@@ -1575,7 +1589,9 @@ def central_pixel(depth):
     """The pixel (u, v) with depth nearest the image's centre."""
     H, W = depth.shape
     v, u = torch.nonzero(depth > 0, as_tuple=True)
-    gap = (u - (W - 1) / 2) ** 2 + (v - (H - 1) / 2) ** 2
+    du = u - (W - 1) / 2
+    dv = v - (H - 1) / 2
+    gap = du ** 2 + dv ** 2
     k = int(gap.argmin())
     return int(u[k]), int(v[k])
 
@@ -1652,7 +1668,8 @@ def draw_ray(r, title):
         bottom.plot(r.z, r.trans, ".-", color="tab:gray", label="transmittance")
         bottom.plot(r.z, r.weights, ".-", color="tab:green", label="w, Eq. (3)")
         bottom.set_xlabel("z [m]")
-    axes[1, 1].set_xlim(r.depth_m - 2.5 * r.tr, r.depth_m + 2.5 * r.tr)
+    near = 2.5 * r.tr
+    axes[1, 1].set_xlim(r.depth_m - near, r.depth_m + near)
     axes[0, 0].set_title("the whole ray (dots: stratified, diamonds: surface samples)")
     axes[0, 1].set_title(f"near the surface: D +- tr shaded, centre band "
                          f"+- {r.centre_band} tr darker")
@@ -1677,7 +1694,8 @@ class TrackTrace(NamedTuple):
 def pose_error(T, gt):
     """Translation (cm) and rotation (degrees) between two poses (4, 4), numpy."""
     trans_cm = 100 * np.linalg.norm(T[:3, 3] - gt[:3, 3])
-    cos = (np.trace(T[:3, :3].T @ gt[:3, :3]) - 1) / 2
+    relative = T[:3, :3].T @ gt[:3, :3]
+    cos = (np.trace(relative) - 1) / 2
     return trans_cm, math.degrees(math.acos(np.clip(cos, -1, 1)))
 
 
@@ -1689,7 +1707,10 @@ def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
     for T_init in starts.values():
         gen = torch.Generator(depth.device).manual_seed(seed)
         steps = track_steps(model, cfg, K, colour, depth, T_init, gen, iters)
-        rows.append([(T.cpu().double().numpy(), loss.item()) for T, loss in steps])
+        row = []
+        for T, loss in steps:
+            row.append((T.cpu().double().numpy(), loss.item()))
+        rows.append(row)
     poses = np.array([[T for T, _ in row] for row in rows])  # (starts, iters, 4, 4)
     loss = np.array([[value for _, value in row] for row in rows])  # (starts, iters)
 
@@ -1722,7 +1743,8 @@ def draw_tracking(t, title, budget):
         for k, name in enumerate(t.starts):
             line = ax.plot(steps, values[k], ".-", label=f"from {name}")[0]
             kept = t.kept[k]
-            ax.plot(steps[kept], values[k, kept], "*", ms=14, color=line.get_color())
+            colour = line.get_color()
+            ax.plot(steps[kept], values[k, kept], "*", ms=14, color=colour)
         ax.axvline(budget, color="0.4", ls=":", label=f"the run's {budget} iterations")
         ax.set_xlabel("iteration")
         ax.set_ylabel(label)
@@ -1774,9 +1796,17 @@ def draw_window(w, up, map_window):
     bars, top = fig.subplots(1, 2, width_ratios=(1.3, 1))
     chosen = np.isin(np.arange(len(w.overlap)), w.window)
     colours = np.where(chosen, "tab:orange", "0.65")
-    bars.bar(w.frames[:-1], w.overlap, width=0.8 * np.diff(w.frames).min(), color=colours)
-    bars.bar(w.frames[-2], w.overlap[-1], width=0.8 * np.diff(w.frames).min(), color="none",
-             edgecolor="black", hatch="//", label="the last keyframe: always in")
+    width = 0.8 * np.diff(w.frames).min()
+    bars.bar(w.frames[:-1], w.overlap, width=width, color=colours)
+    bars.bar(
+        w.frames[-2],
+        w.overlap[-1],
+        width=width,
+        color="none",
+        edgecolor="black",
+        hatch="//",
+        label="the last keyframe: always in",
+    )
     bars.set_xlabel("keyframe (frame number)")
     bars.set_ylabel("co-visibility: share of its points seen")
     bars.set_title(f"|W| - 2 = {map_window - 2} most co-visible + the last keyframe "
@@ -1784,7 +1814,8 @@ def draw_window(w, up, map_window):
     bars.legend(fontsize=8)
 
     a, b = [k for k in range(3) if k != up]
-    arrow = 0.15 * max(np.ptp(w.centres[:, [a, b]], 0).max(), 0.1)  # metres
+    span = np.ptp(w.centres[:, [a, b]], 0).max()
+    arrow = 0.15 * max(span, 0.1)  # metres
     current = np.arange(len(w.frames)) == len(w.frames) - 1
     earlier = np.append(~chosen, False)
     groups = [
@@ -1795,10 +1826,19 @@ def draw_window(w, up, map_window):
     for keep, colour, label in groups:
         c = w.centres[keep][:, [a, b]]
         f = w.forward[keep][:, [a, b]]
-        top.quiver(c[:, 0], c[:, 1], f[:, 0], f[:, 1], color=colour, angles="xy",
-                   scale_units="xy", scale=1 / arrow, width=0.004, label=label)
+        top.quiver(
+            *c.T,
+            *f.T,
+            color=colour,
+            angles="xy",
+            scale_units="xy",
+            scale=1 / arrow,  # an arrow `arrow` metres long
+            width=0.004,
+            label=label,
+        )
         top.plot(c[:, 0], c[:, 1], "o", color=colour, ms=3)
-    tips = w.centres[:, [a, b]] + arrow * w.forward[:, [a, b]]
+    tips = w.centres + arrow * w.forward
+    tips = tips[:, [a, b]]
     top.update_datalim(tips)  # the arrows' tips inside the axes too
     top.autoscale_view()
     top.set_aspect("equal", adjustable="datalim")
@@ -1937,7 +1977,10 @@ def middle_frame(scene, ids):
     middle = len(ids) // 2
     for gap in range(len(ids)):
         for n in (middle - gap, middle + gap):
-            if first <= n < len(ids) and (read_frame(scene, ids[n])[1] > 0).any():
+            if not first <= n < len(ids):
+                continue
+            depth = read_frame(scene, ids[n])[1]
+            if (depth > 0).any():
                 return n
     return 0
 

@@ -343,7 +343,8 @@ def test_surface_samples_span_exactly_d_plus_minus_halfwidth_tr_and_jitter_keeps
     z = dfslam.sample_z(D, **args, gen=torch.Generator().manual_seed(0))
     s = nodes.sort(-1).values
     mids = (s[:, 1:] + s[:, :-1]) / 2
-    assert (z[:, 1:] >= mids - 1e-6).all() and (z[:, :-1] <= mids + 1e-6).all()
+    assert (z[:, 1:] >= mids - 1e-6).all()
+    assert (z[:, :-1] <= mids + 1e-6).all()
 
 
 @pytest.mark.parametrize("far", [1.2, 2.0])
@@ -1501,10 +1502,16 @@ def test_ate_is_zero_after_a_rigid_motion_and_measures_noise():
 def test_ate_rmse_is_the_root_of_the_mean_square_not_the_mean():
     """Four cameras 1 cm off and four 3 cm off, out of the plane in a pattern the rigid fit
     cannot absorb: RMSE sqrt(5) = 2.236 cm, mean 2, median 2, max 3."""
-    corners = np.array([[-1.0, -1, 0], [1, -1, 0], [-1, 1, 0], [1, 1, 0]])
+    corners = np.array([
+        [-1.0, -1, 0],
+        [1, -1, 0],
+        [-1, 1, 0],
+        [1, 1, 0],
+    ])
     gt = np.concatenate([0.5 * corners, corners])
     est = gt.copy()
-    est[:, 2] = np.array([1, -1, -1, 1, 3, -3, -3, 3]) / 100
+    off_cm = np.array([1, -1, -1, 1, 3, -3, -3, 3])
+    est[:, 2] = off_cm / 100
     R, t = dfslam.align_rigid(est, gt)
     assert np.allclose(R, np.eye(3)) and np.allclose(t, 0)  # nothing to align
     m = dfslam.ate(est, gt)
@@ -1736,13 +1743,15 @@ def test_the_ray_figure_is_eq_2_to_4_of_the_samples_training_draws(tiny_model):
     colour, depth, T = tiny_frame(scene, 0)
     u, v = dfslam.central_pixel(depth)
     assert depth[v, u] > 0
-    r = dfslam.ray_profile(model, cfg, scene.K, depth, T, (u, v), torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)
+    r = dfslam.ray_profile(model, cfg, scene.K, depth, T, (u, v), g)
     uv = torch.tensor([[u, v]], dtype=torch.float32)
     rays_o, rays_d = dfslam.pixel_rays(uv, scene.K, T[None])
     with torch.no_grad():
         _, d_hat, sdf, z = dfslam.render_pixels(model, cfg, rays_o, rays_d, depth[v, u][None],
                                                 torch.Generator().manual_seed(3))
-    assert np.array_equal(r.z, z[0].numpy()) and np.array_equal(r.sdf, sdf[0].numpy())
+    assert np.array_equal(r.z, z[0].numpy())
+    assert np.array_equal(r.sdf, sdf[0].numpy())
     weights = dfslam.sdf_to_weights(torch.tensor(r.sdf)[None], cfg.beta)[0].numpy()
     assert np.array_equal(r.weights, weights)
     assert np.allclose(r.weights, r.alpha * r.trans)
@@ -1776,8 +1785,8 @@ def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tra
         assert loss == pytest.approx(trace.loss[k, kept])
         best = dfslam.orthonormalize(torch.tensor(trace.poses[k, kept]).float())
         torch.testing.assert_close(T, best)
-    assert trace.trans_cm[0, 0] == pytest.approx(100 * math.sqrt(0.01 ** 2 * 2 + 0.005 ** 2),
-                                                 rel=1e-4)
+    offset_cm = 100 * math.sqrt(0.01 ** 2 + 0.01 ** 2 + 0.005 ** 2)
+    assert trace.trans_cm[0, 0] == pytest.approx(offset_cm, rel=1e-4)
     assert trace.rot_deg[1, 0] == pytest.approx(0, abs=0.05)  # from the truth: arccos(~1)
 
 
@@ -1819,17 +1828,28 @@ def test_the_slice_height_finds_the_objects_and_the_mesh_section_lies_on_the_mes
 
 
 def test_upright_heights_keep_walls_and_drop_floors():
-    K = (50.0, 50.0, 31.5, 23.5)
+    """A camera 1.5 m up in a z-up world, 2 m from a wall ahead of it, then 2 m above a floor."""
     depth = torch.full((48, 64), 2.0)
-    looking_down = torch.tensor([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
-    looking_level = torch.tensor([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
-    looking_down[:3, :3] = torch.tensor([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # z forward: -up
-    assert dfslam.up_axis(looking_level[None].numpy()) == 2
-    floor = dfslam.upright_heights(depth, looking_down, K, 2)
-    wall = dfslam.upright_heights(depth, looking_level, K, 2)
+    level = torch.tensor([  # columns: camera x right, y down (-z), z forward (+y)
+        [1.0, 0, 0, 0],
+        [0, 0, 1, 0],
+        [0, -1, 0, 1.5],
+        [0, 0, 0, 1],
+    ])
+    down = torch.tensor([  # looking straight down: camera z along -z
+        [1.0, 0, 0, 0],
+        [0, -1, 0, 0],
+        [0, 0, -1, 2.0],
+        [0, 0, 0, 1],
+    ])
+    assert dfslam.up_axis(level[None].numpy()) == 2
+    wall = dfslam.upright_heights(depth, level, K_SMALL, 2)
+    floor = dfslam.upright_heights(depth, down, K_SMALL, 2)
+    assert len(wall) == 47 * 63  # every pixel but the last row and column
     assert len(floor) == 0
-    assert len(wall) == 47 * 63
-    assert wall.min() > 1.5 - 24 / 50 * 2 - 1e-4 and wall.max() < 1.5 + 24 / 50 * 2
+    half = 2.0 * 24 / 50  # the wall's half-height in view
+    assert wall.min() > 1.5 - half - 1e-4
+    assert wall.max() < 1.5 + half
 
 
 def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
@@ -1841,18 +1861,21 @@ def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
     assert n_a == 40 and n_b == round(40 * 2.8 / 3.4)
     assert np.allclose(g.feature, g.basis_fine * g.coeff)
     assert g.channels == (3, 17)  # the last channel of level 0 and of level 5
-    x = torch.tensor([[g.extent[0] + 3.4 / 80, g.extent[2] + 3.4 / 80, 0.45]])
+    half = 3.4 / 80  # half a pixel
+    x = torch.tensor([[g.extent[0] + half, g.extent[2] + half, 0.45]])
     with torch.no_grad():
         assert g.sdf[0, 0] == pytest.approx(model.sdf(x).item(), abs=1e-5)
-        assert g.basis_coarse[0, 0] == pytest.approx(model.geo.basis_features(x)[0, 3].item(),
-                                                     abs=1e-5)
-    assert g.periods == pytest.approx((model.geo.periods[0].item(), model.geo.periods[-1].item()))
+        b = model.geo.basis_features(x)[0]
+        assert g.basis_coarse[0, 0] == pytest.approx(b[3].item(), abs=1e-5)
+    periods = model.geo.periods.tolist()
+    assert g.periods == pytest.approx((periods[0], periods[-1]))
     assert g.section.shape[1:] == (2, 2)
 
 
 def test_the_model_size_curve_is_scene_models_count_and_a_dense_grids_grows_cubically():
     cfg = small_cfg()
-    sides, ours, dense = dfslam.model_sizes(cfg, [[0, 3.2], [0, 2], [0, 1]], sides=(1, 4, 16))
+    bound = [[0, 3.2], [0, 2], [0, 1]]
+    sides, ours, dense = dfslam.model_sizes(cfg, bound, sides=(1, 4, 16))
     for side, n in zip(sides, ours):
         assert n == n_params(dfslam.SceneModel(cfg, [[0, side]] * 3))
     assert len(set(ours)) == 1  # Fig. 7: the same at every size
@@ -1872,13 +1895,15 @@ def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
     assert list(columns["frame"]) == [0, 1]
     assert np.isnan(columns["track_loss"][0]) and columns["track_loss"][1] == 0.125
     assert columns["map_loss"][0] == 0.25 and np.isnan(columns["map_loss"][1])
-    assert list(columns["track_ms"]) == [0, 20] and list(columns["map_ms"]) == [1500, 0]
+    assert list(columns["track_ms"]) == [0, 20]
+    assert list(columns["map_ms"]) == [1500, 0]
     assert list(columns["dist_cm"]) == [0, 0.5]
 
 
 def test_a_figure_drawn_twice_is_the_same_png(tmp_path):
-    r = dfslam.RayProfile(*[np.linspace(0, 1, 5)] * 6, *[np.ones(5, bool)] * 3, 0.5, 0.5, 0.06,
-                          0.4)
+    values = [np.linspace(0, 1, 5)] * 6  # z, surface, sdf, alpha, trans, weights
+    bands = [np.ones(5, bool)] * 3
+    r = dfslam.RayProfile(*values, *bands, 0.5, 0.5, 0.06, 0.4)
     for name in ("a", "b"):
         dfslam.save_figure(dfslam.draw_ray(r, "a ray"), str(tmp_path / f"{name}.png"), 50)
     assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
@@ -1964,7 +1989,7 @@ def test_slow_command_line_is_deterministic_and_writes_outputs(tmp_path, capsys)
     printed = capsys.readouterr().out.splitlines()
     assert sum(line.startswith("frame ") for line in printed) == 10  # a line a frame, twice
     assert max(len(line) for line in printed if line.startswith("frame ")) <= 100
-    assert "reconstruction: the mesh at 0.02 m, 2 views re-rendered" in printed  # 5 frames, every 4th
+    assert "reconstruction: the mesh at 0.02 m, 2 views re-rendered" in printed  # frames 0, 4
     metrics = json.load(open(tmp_path / "a" / "metrics.json"))
     keys = ("ate_rmse_cm", "ate_max_cm", "track_ms_per_iter", "map_ms_per_iter", "fps",
             "n_params", "depth_l1_cm", "psnr_db", "wall_s", "scene")
@@ -2443,7 +2468,9 @@ def test_tum_back_projection_for_the_bound_uses_fx_for_columns_and_fy_for_rows(t
     points = prepare.surface_points(str(tmp_path / "d.png"), c2w, camera, every=1)
     expected = []
     for v, u, z in ((1, 2, 1.0), (4, 6, 2.5)):
-        expected.append([(u - 3.5) / 300 * z + 1, (v - 2.5) / 600 * z + 2, z + 3])
+        x = (u - 3.5) / 300 * z  # columns: fx
+        y = (v - 2.5) / 600 * z  # rows: fy
+        expected.append([x + 1, y + 2, z + 3])
     assert np.allclose(points, expected)
 
 
