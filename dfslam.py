@@ -9,8 +9,9 @@ Included: factor grids (multi-level basis grids tiled over the scene x a coeffic
 geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and feature-
 integration colour rendering, the four losses, constant-velocity tracking, windowed keyframe
 mapping with joint pose refinement; then a faster CPU lookup, the scene reader (one layout:
-data/prepare_*.py convert other datasets), the trajectory, the mesh and re-rendered views, and
-the command line. Ground-truth mesh evaluation is data/evaluate.py.
+data/prepare_*.py convert other datasets), the trajectory, the mesh and re-rendered views,
+figures of the method at work drawn from the run's own map (matplotlib's Figure, no pyplot),
+and the command line. Ground-truth mesh evaluation is data/evaluate.py.
 Left out: the authors' two processes (they strictly alternate: one loop is the same algorithm),
 a GUI, custom CUDA.
 
@@ -1379,14 +1380,16 @@ def reconstruct(cfg, scene, ids, model, est, out_dir):
 def up_axis(poses):
     """The world axis (0, 1 or 2) nearest the cameras' mean up (-y in OpenCV axes), from poses
     (N, 4, 4): rooms are filmed with the camera roughly upright."""
-    up = poses[:, :3, 1].mean(0)  # (3,) the mean down, in the world
-    return int(np.abs(up).argmax())
+    down = poses[:, :3, 1].mean(0)  # (3,) the cameras' mean +y, in the world
+    return int(np.abs(down).argmax())
 
 
 def view_points(depth, c2w, K):
     """Every pixel's measured surface point (H, W, 3), world coordinates, of one view."""
     H, W = depth.shape
-    v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    rows = torch.arange(H, device=depth.device)
+    cols = torch.arange(W, device=depth.device)
+    v, u = torch.meshgrid(rows, cols, indexing="ij")
     uv = torch.stack([u, v], -1).reshape(-1, 2).float()  # (H W, 2)
     rays_o, rays_d = pixel_rays(uv, K, c2w.expand(len(uv), 4, 4))
     points = rays_o + depth.reshape(-1, 1) * rays_d  # (H W, 3)
@@ -1504,12 +1507,10 @@ def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
 
 def mark_tiles(ax, extent, origin, period):
     """Dashed lines where a basis level's tiles meet, inside extent (a_lo, a_hi, b_lo, b_hi)."""
-    for k, (lo, hi) in enumerate((extent[:2], extent[2:])):
-        for edge in np.arange(origin[k], hi, period)[1:]:
-            if k == 0:
-                ax.axvline(edge, color="white", lw=0.8, ls="--")
-            else:
-                ax.axhline(edge, color="white", lw=0.8, ls="--")
+    for edge in np.arange(origin[0], extent[1], period)[1:]:
+        ax.axvline(edge, color="white", lw=0.8, ls="--")
+    for edge in np.arange(origin[1], extent[3], period)[1:]:
+        ax.axhline(edge, color="white", lw=0.8, ls="--")
 
 
 def draw_factor_slice(g):
@@ -1879,11 +1880,9 @@ def draw_glance(steps, aligned_cm):
     return fig
 
 
-def model_sizes(cfg, bound, sides=(1, 2, 5, 10, 20, 40)):
-    """SceneModel's parameters on cubes of these sides (m), and a dense grid's of as many
-    channels at this bound's finest geometry cell (M / scene_reso_g) -> (sides, ours, dense)."""
-    bound = np.asarray(bound, dtype=float)
-    cell = np.ptp(bound, 1).max() / cfg.scene_reso_g
+def model_sizes(cfg, cell, sides=(1, 2, 5, 10, 20, 40)):
+    """SceneModel's parameters on cubes of these sides (m), and those of a dense grid of as
+    many channels with `cell`-metre cells -> (sides, ours, dense)."""
     ours = []
     for side in sides:
         model = SceneModel(cfg, [[0, side]] * 3)
@@ -1925,26 +1924,28 @@ def figure_of_grids(model, cfg, scene, ids, est):
     return draw_factor_slice(factor_slice(model, axis, height, gt_mesh))
 
 
-def figure_of_tracking(model, cfg, K, frame, est, gt, n):
-    """Frame n (colour, depth) tracked again on the final map, from Eq. (12)'s guess and from
-    the previous pose, for 1.5 x the run's iterations; None before frame 2."""
+def figure_of_tracking(model, cfg, scene, ids, est, n):
+    """Frame ids[n] tracked again on the final map, from Eq. (12)'s guess and from the previous
+    pose, for 1.5 x the run's iterations; None before the third frame."""
     if n < 2:
         return None
-    dev = frame[1].device
+    dev = next(model.parameters()).device
+    frame = [t.to(dev) for t in read_frame(scene, ids[n])]
     previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
     before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
     starts = {
         "constant velocity, Eq. (12)": const_velocity(previous, before),
         "the previous pose": previous,
     }
-    if gt is not None and not np.isfinite(gt[n]).all():
-        gt = None
-    truth = None if gt is None else gt[n]
+    truth = None
+    if scene.poses is not None and np.isfinite(scene.poses[ids[n]]).all():
+        truth = scene.poses[ids[n]]
+
     budget = track_iters(cfg, n)
     iters = budget + budget // 2  # past the budget: does either start still improve?
-    trace = tracking_trace(model, cfg, K, frame, starts, truth, iters=iters, seed=cfg.seed)
-    return draw_tracking(trace, f"Tracking (Eq. 11-12): frame {n} again on the final map",
-                         budget)
+    trace = tracking_trace(model, cfg, scene.K, frame, starts, truth, iters=iters, seed=cfg.seed)
+    title = f"Tracking (Eq. 11-12): frame {ids[n]} again on the final map"
+    return draw_tracking(trace, title, budget)
 
 
 def figure_of_window(cfg, scene, ids, est, steps):
@@ -1957,17 +1958,6 @@ def figure_of_window(cfg, scene, ids, est, steps):
     gen = torch.Generator().manual_seed(cfg.seed)
     w = window_choice(cfg, scene.K, keyframes, [ids[n] for n in mapped], gen)
     return draw_window(w, up_axis(est), cfg.map_window)
-
-
-def glance_errors(est, gt):
-    """Each frame's aligned error (N,) in cm, nan where the ground truth is not finite; None
-    without ground truth."""
-    if gt is None:
-        return None
-    ok = np.isfinite(gt).all((1, 2))
-    errors = np.full(len(est), np.nan)
-    errors[ok] = aligned_errors(est[ok, :3, 3], gt[ok, :3, 3])
-    return errors
 
 
 def middle_frame(scene, ids):
@@ -1985,28 +1975,45 @@ def middle_frame(scene, ids):
     return 0
 
 
-def write_figures(model, cfg, scene, ids, est, out_dir):
-    """The six figures of the run in out_dir (its map, poses est (N, 4, 4) of frames ids, and
-    steps.txt) -> figures/*.png. The map is read, never changed."""
+def figure_of_ray(model, cfg, scene, ids, est, n):
+    """The central ray of frame ids[n] at its estimated pose, sampled as training does."""
     dev = next(model.parameters()).device
+    depth = read_frame(scene, ids[n])[1].to(dev)
+    c2w = torch.tensor(est[n], dtype=torch.float32, device=dev)
     gen = torch.Generator(dev).manual_seed(cfg.seed)
-    steps = read_steps(os.path.join(out_dir, "steps.txt"))
-    gt = None
+    ray = ray_profile(model, cfg, scene.K, depth, c2w, central_pixel(depth), gen)
+    return draw_ray(ray, f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands")
+
+
+def figure_of_glance(scene, ids, est, steps):
+    """The run at a glance, with each frame's aligned error where there is ground truth."""
+    errors = None
     if scene.poses is not None:
         gt = scene.poses[ids]
-    n = middle_frame(scene, ids)  # the ray's and the tracked frame
-    colour, depth = (t.to(dev) for t in read_frame(scene, ids[n]))
-    c2w = torch.tensor(est[n], dtype=torch.float32, device=dev)
+        ok = np.isfinite(gt).all((1, 2))
+        errors = np.full(len(est), np.nan)  # (N,) cm
+        errors[ok] = aligned_errors(est[ok, :3, 3], gt[ok, :3, 3])
+    return draw_glance(steps, errors)
 
+
+def figure_of_model_size(cfg, bound):
+    """Fig. 7 against a dense grid with this map's finest geometry cells (M / scene_reso_g)."""
+    cell = np.ptp(np.asarray(bound, dtype=float), 1).max() / cfg.scene_reso_g  # metres
+    return draw_model_sizes(*model_sizes(cfg, cell), 100 * cell)
+
+
+def write_figures(model, cfg, scene, ids, est, out_dir):
+    """The six figures of the run in out_dir (its map, poses est (N, 4, 4) of frames ids, and
+    steps.txt) as figures/NAME.png -> the names drawn. The map is read, never changed."""
+    steps = read_steps(os.path.join(out_dir, "steps.txt"))
+    n = middle_frame(scene, ids)  # the ray's and the tracked frame
     figures = {
         "factor_grids": figure_of_grids(model, cfg, scene, ids, est),
-        "ray": draw_ray(ray_profile(model, cfg, scene.K, depth, c2w, central_pixel(depth), gen),
-                        f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands"),
-        "tracking": figure_of_tracking(model, cfg, scene.K, (colour, depth), est, gt, n),
+        "ray": figure_of_ray(model, cfg, scene, ids, est, n),
+        "tracking": figure_of_tracking(model, cfg, scene, ids, est, n),
         "window": figure_of_window(cfg, scene, ids, est, steps),
-        "glance": draw_glance(steps, glance_errors(est, gt)),
-        "model_size": draw_model_sizes(*model_sizes(cfg, scene.bound),
-                                       100 * np.ptp(scene.bound, 1).max() / cfg.scene_reso_g),
+        "glance": figure_of_glance(scene, ids, est, steps),
+        "model_size": figure_of_model_size(cfg, scene.bound),
     }
     drawn = {name: fig for name, fig in figures.items() if fig is not None}
     for name, fig in drawn.items():

@@ -1874,13 +1874,11 @@ def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
 
 def test_the_model_size_curve_is_scene_models_count_and_a_dense_grids_grows_cubically():
     cfg = small_cfg()
-    bound = [[0, 3.2], [0, 2], [0, 1]]
-    sides, ours, dense = dfslam.model_sizes(cfg, bound, sides=(1, 4, 16))
+    sides, ours, dense = dfslam.model_sizes(cfg, 0.05, sides=(1, 4, 16))
     for side, n in zip(sides, ours):
         assert n == n_params(dfslam.SceneModel(cfg, [[0, side]] * 3))
     assert len(set(ours)) == 1  # Fig. 7: the same at every size
-    cell = 3.2 / cfg.scene_reso_g
-    assert dense == pytest.approx([18 * (s / cell) ** 3 for s in sides])
+    assert dense == pytest.approx([18 * 20 ** 3, 18 * 80 ** 3, 18 * 320 ** 3])  # 5 cm cells
 
 
 def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
