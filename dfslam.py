@@ -10,7 +10,7 @@ geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and
 integration colour rendering, the four losses, constant-velocity tracking, windowed keyframe
 mapping with joint pose refinement; then a faster CPU lookup, the scene reader (one layout:
 data/prepare_*.py convert other datasets), the trajectory, the mesh and re-rendered views,
-figures of the method at work drawn from the run's own map (matplotlib's Figure, no pyplot),
+figures of the method at work drawn from the run's own map (matplotlib's Figure API, headless),
 and the command line. Ground-truth mesh evaluation is data/evaluate.py.
 Left out: the authors' two processes (they strictly alternate: one loop is the same algorithm),
 a GUI, custom CUDA.
@@ -1875,7 +1875,7 @@ def draw_glance(steps, aligned_cm):
         ax.set_yscale("log")
     for ax in (error, track, mapping):
         ax.grid(alpha=0.3)
-    fig.suptitle("The run at a glance: every frame's error and losses")
+    fig.suptitle("The run at a glance (Sec. 3.3): every frame's error and losses")
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.07, top=0.93, hspace=0.12)
     return fig
 
