@@ -1281,18 +1281,20 @@ def draw_view(colour, rgb, depth, d_hat, tr, frame):
     return fig
 
 
-def top_axes(positions):
-    """The two world axes (sorted) that positions (N, 3) spread most along: a top view."""
-    return np.sort(np.argsort(positions.std(0))[1:])
+def up_axis(poses):
+    """The world axis (0, 1 or 2) nearest the cameras' mean up (-y in OpenCV axes), from poses
+    (N, 4, 4): rooms are filmed with the camera roughly upright."""
+    down = poses[:, :3, 1].mean(0)  # (3,) the cameras' mean +y, in the world
+    return int(np.abs(down).argmax())
 
 
-def draw_trajectory(est_t, gt_t):
-    """Top view of the ground-truth and the rigidly aligned estimated camera centres (N, 3),
-    in metres -> a Figure titled with the ATE."""
+def draw_trajectory(est_t, gt_t, up):
+    """Top view, looking down world axis `up`, of the ground-truth and the rigidly aligned
+    estimated camera centres (N, 3), in metres -> a Figure titled with the ATE."""
     ate_cm = ate(est_t, gt_t)["ate_rmse_cm"]
     R, t = align_rigid(est_t, gt_t)
     aligned = est_t @ R.T + t
-    a, b = top_axes(gt_t)
+    a, b = [k for k in range(3) if k != up]  # the floor's two axes
 
     fig = Figure(figsize=(6, 5.4))
     ax = fig.subplots()
@@ -1361,7 +1363,7 @@ def reconstruct(cfg, scene, ids, model, est, out_dir):
         ok = np.isfinite(scene.poses[ids]).all((1, 2))
         if ok.sum() > 2:
             gt_t = scene.poses[ids][ok, :3, 3]
-            fig = draw_trajectory(est[ok, :3, 3], gt_t)
+            fig = draw_trajectory(est[ok, :3, 3], gt_t, up_axis(est))
             save_figure(fig, os.path.join(out_dir, "trajectory.png"), cfg.picture_dpi)
 
     saved = {
@@ -1377,13 +1379,6 @@ def reconstruct(cfg, scene, ids, model, est, out_dir):
 # Each figure has a function that computes its numbers (plain arrays, from a model, a Config
 # and the scene) and one that draws them as a matplotlib Figure; write_figures saves all six
 # under figures/. In a notebook, call either half on a finished run or on load_map's.
-def up_axis(poses):
-    """The world axis (0, 1 or 2) nearest the cameras' mean up (-y in OpenCV axes), from poses
-    (N, 4, 4): rooms are filmed with the camera roughly upright."""
-    down = poses[:, :3, 1].mean(0)  # (3,) the cameras' mean +y, in the world
-    return int(np.abs(down).argmax())
-
-
 def view_points(depth, c2w, K):
     """Every pixel's measured surface point (H, W, 3), world coordinates, of one view."""
     H, W = depth.shape

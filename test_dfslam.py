@@ -1539,6 +1539,22 @@ def test_the_alignment_of_a_planar_trajectory_is_a_rotation_not_a_reflection():
     assert dfslam.ate(est, gt)["ate_rmse_cm"] < 1e-8
 
 
+def test_the_trajectory_picture_looks_down_the_cameras_up_axis():
+    """A camera turning in place (fr1/rpy) moves more in height than along one floor axis: the
+    top view still shows the floor's two axes, the ones other than the cameras' up."""
+    t = np.linspace(0, 2 * np.pi, 30)
+    gt = np.stack([0.02 * np.cos(t), 0.2 * np.sin(t), 1.5 + 0.1 * np.sin(3 * t)], 1)  # z is up
+    upright = np.tile(np.eye(4), (30, 1, 1))
+    upright[:, :3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # looks along +y, image down is -z
+    upright[:, :3, 3] = gt
+    up = dfslam.up_axis(upright)
+    assert up == 2
+    fig = dfslam.draw_trajectory(gt + 0.01, gt, up)
+    ax = fig.axes[0]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "y [m]")
+    np.testing.assert_allclose(ax.lines[0].get_xydata(), gt[:, :2])
+
+
 def test_tum_line_round_trips_with_a_scalar_last_quaternion():
     for seed in range(20):
         T = np.eye(4)
