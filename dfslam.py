@@ -45,16 +45,63 @@ from scipy.spatial.transform import Rotation
 from skimage import measure
 
 
-# %% ---- Config: the only source of numbers ----
+
+# %% [markdown]
+# # DF-SLAM, read beside the paper
+#
+# This notebook is `dfslam.py` itself, opened by Jupytext: the file is the program, and its
+# `# %% [markdown]` cells are these notes. It follows the paper's order: the scene representation
+# (Sec. 3.1), feature integration rendering (Sec. 3.2), the losses, tracking and mapping (Sec. 3.3),
+# then what a run needs around the method: a faster CPU lookup, the scene reader, the trajectory,
+# reconstruction, figures of the method at work, and the command line.
+#
+# Each section opens with the paper's equations, numbered as the paper numbers them, and then the
+# code; the line that computes an equation carries `# Eq. (k)`. The cells only define functions:
+# run them all, then call `run` or `main` (the README's "In a notebook" shows how).
+#
+# | paper | equations | here |
+# |---|---|---|
+# | Sec. 3.1, dictionary factors | (1)-(4) | `FactorGrids`, `SceneModel`, `sdf_to_weights`, `render_depth` |
+# | Sec. 3.2, feature integration | (5)-(6) | `integrate_features`, `render_rays` |
+# | Sec. 3.3, losses | (7)-(11) | `loss_terms`, `total_loss`, `frame_loss` |
+# | Sec. 3.3, tracking | (12) | `const_velocity`, `track` |
+# | Sec. 3.3, mapping | (11) | `select_window`, `map_window`, `slam` |
+#
+# Conventions: poses are camera-to-world 4 x 4 matrices in OpenCV axes (x right, y down, z
+# forward); the decoded SDF $s$ is in units of the truncation distance $tr$; shapes in comments
+# use `R` rays, `S` samples a ray, `C` feature channels, `P` points, `B` frames, `H, W` pixels.
+
+
+
+# %% [markdown]
+# ## The numbers: `Config`
+#
+# Every number the method uses is a field of one frozen dataclass, and each says where it comes
+# from. The paper fixes the representation (six basis levels of 4, 4, 4, 2, 2, 2 channels, a
+# coefficient grid of resolution 32), $tr = 6$ cm, $\beta = 10$, and the pixel and iteration
+# counts; the authors' code supplies what the paper leaves out (grid sizes, sampling, loss weights,
+# learning rates). A scene changes fields through its `scene.json`, a user through one flag a
+# field: nothing edits the defaults.
+#
+# `Losses` names the five terms of the total loss of Sec. 3.3: the paper's colour, depth,
+# free-space and SDF terms, with the SDF term split into a centre band and a tail, which the paper
+# weighs differently "following ESLAM".
+
+
+
+# %%
 class Losses(NamedTuple):
-    """The five terms of Eq. (11), Eq. (10) split into two bands, or the terms' weights."""
-    colour: float  # Eq. (7)
-    depth: float  # Eq. (8)
-    free_space: float  # Eq. (9)
-    sdf_centre: float  # Eq. (10), |z - D| < centre_band tr
-    sdf_tail: float  # Eq. (10), the rest of the truncation region
+    """The five terms of the total loss (Sec. 3.3), L_sdf split into two bands, or their
+    weights lambda."""
+    colour: float  # L_c
+    depth: float  # L_d
+    free_space: float  # L_fs
+    sdf_centre: float  # L_sdf where |z - D| < centre_band tr
+    sdf_tail: float  # L_sdf in the rest of the truncation region
 
 
+
+# %%
 @dataclasses.dataclass(frozen=True)
 class Config:
     # -- representation (paper Sec. 3.1 and 4; the authors' FactorFields.py where it is silent)
@@ -72,14 +119,14 @@ class Config:
     shared_grids: bool = False  # ablation (paper Table 6): one grid set (geometry's) for both
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
     tr: float = 0.06  # paper: truncation distance (m); the decoder's SDF is in units of tr
-    beta: float = 10.0  # paper: sharpness of the TSDF-to-opacity map, Eq. (2)
+    beta: float = 10.0  # paper: sharpness of the TSDF-to-opacity map (Sec. 3.1)
     n_strat: int = 32  # authors (Replica): stratified samples over [0, strat_far * D]
     n_surf: int = 8  # authors (Replica): samples around the measured depth
     strat_far: float = 1.2  # authors: stratified samples end at 1.2 x measured depth
     surf_halfwidth: float = 1.5  # authors: surface samples span D +- 1.5 tr
     detach_color_weights: bool = True  # authors (Replica): colour loss does not move geometry
     volume_rendering: bool = False  # ablation (Table 8): decode each sample, then composite
-    # -- losses, Eq. (7)-(11)
+    # -- losses (Sec. 3.3)
     track_weights: Losses = Losses(5.0, 0.1, 10.0, 5000.0, 50.0)  # authors' tracker (Replica)
     map_weights: Losses = Losses(5.0, 0.1, 5.0, 2000.0, 10.0)  # authors' mapper (Replica)
     centre_band: float = 0.4  # authors: SDF centre band |z - D| < 0.4 tr, tail the rest of tr
@@ -130,7 +177,31 @@ class Config:
     lookup_split: int = 8  # CPU lookup (trilinear_stacked): points in this many batches
 
 
-# %% ---- Preliminaries: poses and rays ----
+
+# %% [markdown]
+# ## Preliminaries: poses, rays and samples
+#
+# A pose is a rigid motion $\mathbf{T} \in SE(3)$. Tracking and mapping never optimise its sixteen
+# entries: they optimise a twist $\xi = (\rho, \phi) \in \mathbb{R}^6$ applied on the right,
+# $\mathbf{T} = \mathbf{T}_0 \exp(\xi^\wedge)$, so that every iterate is a rotation and a
+# translation. The twist starts at zero each time, so its gradient is the pose's gradient at
+# $\mathbf{T}_0$.
+#
+# A pixel $(u, v)$ casts a ray from the camera centre $\mathbf{o}$ along $\mathbf{d}$, and the
+# paper's samples on it are
+#
+# $$
+# x_i = \mathbf{o} + z_i \mathbf{d}, \qquad i \in \{1, \ldots, N\}
+# $$
+#
+# Here $\mathbf{d}$ is scaled so that its component along the optical axis is 1, not to unit
+# length: then $z_i$ is a depth, the quantity the sensor measures, and $z_i - D(r)$ compares like
+# with like at every pixel. A unit-length $\mathbf{d}$ would make $z_i$ a distance along the ray,
+# longer than the depth away from the image centre.
+
+
+
+# %%
 def hat(xi):
     """se(3) twist (..., 6) = (rho, phi) -> 4x4 matrix [[phi^, rho], [0, 0]]."""
     x, y, z, a, b, c = xi.unbind(-1)
@@ -169,6 +240,15 @@ def pixel_rays(uv, K, c2w):
     return rays_o, rays_d
 
 
+
+# %% [markdown]
+# Where the $N$ samples lie follows the authors: 32 spread evenly over $[0, 1.2\,D]$ and 8 over
+# $D \pm 1.5\,tr$, around the *measured* depth $D$, each jittered within its interval. The
+# pixels are drawn uniformly among those with depth.
+
+
+
+# %%
 def sample_pixels(valid, n, valid_frac, gen, edge=0):
     """n pixels (B, n, 2) uv per image, uniform (with replacement) over valid (B, H, W), `edge`
     px clear of the border: the first valid ones among enough uniform candidates that a
@@ -218,7 +298,30 @@ def sample_z(depth, *, n_strat, n_surf, far, halfwidth, tr, gen):
     return lo + (hi - lo) * jitter
 
 
-# %% ---- Sec. 3.1: dictionary factor grids ----
+
+# %% [markdown]
+# ## Sec. 3.1: dictionary factors
+#
+# A point's feature is the element-wise product of a basis factor and a coefficient factor, each
+# read by trilinear interpolation from learnable grids:
+#
+# $$
+# f_g(x) = b_g(x) \odot c_g(x), \qquad f_a(x) = b_a(x) \odot c_a(x)
+# $$
+#
+# Geometry ($g$) and appearance ($a$) have a set each: geometry settles sooner than colour, and one
+# shared set lets the colour loss overwrite it (the `--shared-grids true` ablation). The basis $b$
+# comes from six levels of grids $B^l$ of linearly rising resolution, 18 channels in all; the
+# coefficient $c$ from one coarse grid $C$ of 18 channels over the scene's bound.
+#
+# Sizes: the paper's formula for the basis resolution has no reading in metres, so the authors'
+# code fixes a budget of parameters instead. The coefficient grid takes about $32^3$ cells, spread
+# by the bound's aspect; the basis grids share the rest, keeping the linear rise. The basis starts
+# as distinct smooth cosine (DCT) atoms, the coefficients as a constant.
+
+
+
+# %%
 def cells_by_aspect(n_cells, extent):
     """Per-axis cell counts with about n_cells cubic cells over a box (authors' N_to_reso)."""
     voxel = (np.prod(extent) / n_cells) ** (1 / 3)
@@ -254,6 +357,27 @@ def dct_atoms(channels, reso):
     return torch.stack(volumes)[None]  # (1, C, R, R, R)
 
 
+
+# %% [markdown]
+# ### Tiling: what keeps the model's size fixed
+#
+# A basis level is not stretched over the room; it is tiled. Level $l$ repeats every $p_l$ metres,
+# and a point reads it at its position inside its tile,
+#
+# $$
+# b^l(x) = B^l\left(\frac{(x - x_{min}) \;\mathrm{mod}\; p_l}{p_l}\right)
+# $$
+#
+# so the basis grids hold a dictionary of local patterns, reused in every tile, and what differs
+# from place to place is carried by the coefficient grid, whose cells cover the bound once. The
+# number of parameters therefore does not depend on the size of the scene (the paper's Fig. 7): a
+# larger bound makes the tiles repeat more often and the coefficient cells larger, and adds no
+# parameter. The finest geometry level has about $M / 384$ metres a cell, $M$ the bound's largest
+# extent ($M / 768$ for appearance).
+
+
+
+# %%
 def trilinear(grid, t, align_corners):
     """Trilinear interpolation of grid (1, C, D, H, W) at t (P, 3) = (x, y, z) in [0, 1] across
     the grid (0 and 1: its end nodes if align_corners, else its outer cell edges), border padding
@@ -309,6 +433,24 @@ class FactorGrids(nn.Module):
         return self.basis_features(x) * self.coeff_features(x)
 
 
+
+# %% [markdown]
+# ### The decoders: the TSDF, Eq. (1), and colour
+#
+# $$
+# s(x_i) = \mathrm{MLP}_g(f_g(x_i)) \tag{1}
+# $$
+#
+# The geometry decoder (18 $\to$ 64 $\to$ 1, GELU) turns a geometry feature into a truncated signed
+# distance. What readers most often get wrong: $s$ is in units of $tr$, not metres. $s = 1$ is
+# $tr = 6$ cm or more in front of a surface, $s = 0$ on it, $s < 0$ behind it. Eq. (2)'s
+# $\beta = 10$ only makes sense on that scale, and Eq. (9)-(10) then compare $s$ with 1 and
+# $s\,tr$ with a distance in metres. The colour decoder $\mathrm{MLP}_a$ (18 $\to$ 128 $\to$ 3,
+# GELU, sigmoid) is used by Eq. (6).
+
+
+
+# %%
 class SceneModel(nn.Module):
     """Geometry and appearance factor grids with their decoders, in world coordinates."""
 
@@ -367,6 +509,32 @@ class SceneModel(nn.Module):
         return sdf, self.app(x)
 
 
+
+# %% [markdown]
+# ### From the TSDF to weights and depth, Eq. (2)-(4)
+#
+# $$
+# \sigma(x_i) = 1 - \exp\left(-\beta \cdot \mathrm{sigmoid}(-s(x_i) \cdot \beta)\right) \tag{2}
+# $$
+#
+# $$
+# w_i = \sigma(x_i) \prod_{j=1}^{i-1} \left(1 - \sigma(x_j)\right) \tag{3}
+# $$
+#
+# $$
+# \hat{D}(r) = \sum_{i=1}^{N} w_i z_i \tag{4}
+# $$
+#
+# The paper calls $\sigma$ a volume density, but Eq. (2) makes it an opacity: the chance, between 0
+# and $1 - e^{-\beta}$, that the ray ends at sample $i$, with no spacing between samples in it
+# (NeRF's $1 - e^{-\sigma \delta}$ needs one; this does not). Eq. (3)'s weights are products of
+# opacities, so they are never negative and sum to at most 1. With $\beta = 10$ the opacity is
+# almost 1 once $s < 0$ and almost 0 for $s > 0.5$: the weight gathers where $s$ crosses zero, and
+# Eq. (4) turns that into a depth. The product runs over samples sorted by depth.
+
+
+
+# %%
 def opacity(sdf, beta):
     """A sample's opacity alpha from its TSDF, Eq. (2): (R, S) -> (R, S)."""
     return 1 - torch.exp(-beta * torch.sigmoid(-sdf * beta))  # Eq. (2)
@@ -391,7 +559,29 @@ def render_depth(weights, z_vals):
     return (weights * z_vals).sum(-1)  # Eq. (4)
 
 
-# %% ---- Sec. 3.2: feature integration rendering ----
+
+# %% [markdown]
+# ## Sec. 3.2: feature integration rendering, Eq. (5)-(6)
+#
+# $$
+# f_a(r) = \sum_{i=1}^{N} w_i f_a(x_i) \tag{5}
+# $$
+#
+# $$
+# \hat{C}(r) = \mathrm{MLP}_a(f_a(r)) \tag{6}
+# $$
+#
+# Volume rendering decodes a colour at each of a ray's $N$ samples and blends the colours; DF-SLAM
+# blends the samples' appearance features with the same weights and decodes once a ray, $N$ times
+# fewer runs of the colour decoder. The two agree only for a linear decoder (a test shows it); with
+# the GELU inside $\mathrm{MLP}_a$ they differ, and the paper's Table 8 finds the integrated
+# feature decodes as well (`--volume-rendering true` runs the other). As in the authors' code, the
+# colour loss does not reach the weights ($w$ is detached in Eq. (5)), so colour cannot bend the
+# geometry.
+
+
+
+# %%
 def integrate_features(weights, feats):
     """Ray feature f_a(r) = sum_i w_i f_a(x_i), Eq. (5): (R, S), (R, S, C) -> (R, C)."""
     return (weights[..., None] * feats).sum(-2)  # Eq. (5)
@@ -442,7 +632,47 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
     return rgb, depth, sdf, z_vals
 
 
-# %% ---- Sec. 3.3: losses ----
+
+# %% [markdown]
+# ## Sec. 3.3: the losses, Eq. (7)-(10)
+#
+# For a batch $R$ of rays, $R_{vd}$ those with valid depth:
+#
+# $$
+# \mathcal{L}_c = \frac{1}{|R|} \sum_{r \in R} \left(C(r) - \hat{C}(r)\right)^2 \tag{7}
+# $$
+#
+# $$
+# \mathcal{L}_d = \frac{1}{|R_{vd}|} \sum_{r \in R_{vd}} \left(D(r) - \hat{D}(r)\right)^2 \tag{8}
+# $$
+#
+# $$
+# \mathcal{L}_{fs} = \frac{1}{|R_{vd}|} \sum_{r \in R_{vd}} \frac{1}{|P^{fs}_r|}
+# \sum_{x_i \in P^{fs}_r} \left(s(x_i) - tr\right)^2 \tag{9}
+# $$
+#
+# $$
+# \mathcal{L}_{sdf} = \frac{1}{|R_{vd}|} \sum_{r \in R_{vd}} \frac{1}{|P^{t}_r|}
+# \sum_{x_i \in P^{t}_r} \left(s(x_i) + z_i - D(r)\right)^2 \tag{10}
+# $$
+#
+# Which samples each SDF term sees is set by a sample's gap $z_i - D(r)$ to the measured surface:
+#
+# | samples | gap | term | target |
+# |---|---|---|---|
+# | free space, $P^{fs}_r$ | $< -tr$ | Eq. (9) | $s = 1$, that is $tr$ |
+# | centre band of $P^t_r$ | within $\pm 0.4\,tr$ | Eq. (10), the centre weight | $s\,tr = D - z$ |
+# | tail of $P^t_r$ | the rest of $\pm tr$ | Eq. (10), the tail weight | the same |
+# | behind the surface | $> tr$ | none | |
+#
+# With $s$ in units of $tr$, Eq. (9)'s target $tr$ is $s = 1$ and Eq. (10)'s residual is
+# $s\,tr + z_i - D(r)$ in metres. Samples more than $tr$ behind the measured surface get no SDF
+# loss: one depth reading says nothing of what lies behind it. Each SDF term is a mean over a
+# ray's samples, then over the rays, as the paper writes it.
+
+
+
+# %%
 def sample_masks(z_vals, depth_m, *, tr, centre_band):
     """Which samples each SDF term sees (R, S): free space (in front of the truncation region),
     centre and tail of the truncation region. Samples behind D + tr get no SDF loss."""
@@ -484,6 +714,24 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
     return Losses(colour, depth, free_space, sdf_centre, sdf_tail)
 
 
+
+# %% [markdown]
+# ### The total loss, Eq. (11), and the rays it sees
+#
+# $$
+# \mathcal{L} = \lambda_c \mathcal{L}_c + \lambda_d \mathcal{L}_d + \lambda_{fs} \mathcal{L}_{fs}
+# + \lambda_{sdf} \mathcal{L}_{sdf} \tag{11}
+# $$
+#
+# Tracking and mapping use the same loss with their own weights $\lambda$ (`track_weights`,
+# `map_weights`: five each, $\lambda_{sdf}$ split into centre and tail). Rays without depth, or
+# whose measured surface point lies outside the bound, are skipped by every term. While tracking,
+# a ray whose depth error exceeds 10 times the median skips the depth and SDF terms (the authors'
+# rule against occlusions and holes in the map); mapping keeps every ray.
+
+
+
+# %%
 def total_loss(terms, weights):
     """L = lambda_c L_c + lambda_d L_d + lambda_fs L_fs + lambda_sdf L_sdf, Eq. (11)."""
     return sum(w * term for w, term in zip(weights, terms))  # Eq. (11)
@@ -513,7 +761,27 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier)
     return total_loss(terms, weights), terms
 
 
-# %% ---- Sec. 3.3: tracking ----
+
+# %% [markdown]
+# ### Tracking: constant velocity, Eq. (12)
+#
+# $$
+# \mathbf{T}_i = \mathbf{T}_{i-1} \mathbf{T}_{i-2}^{-1} \mathbf{T}_{i-1} \tag{12}
+# $$
+#
+# Each frame's tracking starts from this guess. Why compose and not add:
+# $\mathbf{T}_{i-1} \mathbf{T}_{i-2}^{-1}$ is the last motion, a rigid motion in the world frame,
+# and applying it once more gives a rigid motion again. Extrapolating the matrices' entries,
+# $2\mathbf{T}_{i-1} - \mathbf{T}_{i-2}$, leaves $SE(3)$: its rotation block shears and scales
+# (the authors extrapolate quaternions and translations linearly, which is close for small
+# motions). Composition is exact for motion at constant velocity, which a test checks.
+#
+# Until two poses exist there is no velocity: frame 1 starts from frame 0's pose, and frames 1-3
+# take 5 times the iterations (ours; `--warmup-frames 0` is the paper).
+
+
+
+# %%
 def const_velocity(T_prev, T_prev2):
     """Constant velocity, Eq. (12): T_i = T_{i-1} T_{i-2}^-1 T_{i-1}, kept on SE(3)."""
     return orthonormalize(T_prev @ torch.linalg.inv(T_prev2) @ T_prev)  # Eq. (12)
@@ -536,6 +804,16 @@ def track_iters(cfg, n):
     return cfg.track_iters
 
 
+
+# %% [markdown]
+# Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. Each iteration draws
+# $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with the tracking
+# weights, and takes an Adam step on the twist. The pose kept is the one with the lowest loss
+# seen, not the last, as in the authors' code.
+
+
+
+# %%
 def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
     """Tracking's iterations on the frozen map, frame (H, W, 3), (H, W), from T_init (4, 4):
     yields each iteration's pose (4, 4) and its loss (), Eq. (11), before Adam's step, both
@@ -599,7 +877,23 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
     return orthonormalize(best_T), best_loss.item()
 
 
-# %% ---- Sec. 3.3: mapping ----
+
+# %% [markdown]
+# ### Mapping: keyframes and the window
+#
+# Every $k = 4$th frame (and the last) is mapped and then kept as a keyframe. Its window holds
+# $|W|$ frames: the $|W| - 2$ earlier keyframes that see most of what the current frame sees, the
+# last keyframe, and the current frame; $R_m = 4000$ rays are spread evenly over them.
+#
+# Why rank by co-visibility and not take the latest keyframes: mapping must correct the map where
+# the current frame looks, and the frames that pin those surfaces are the ones that saw them,
+# which after the camera comes back may be old. The latest keyframes would re-fit what was just
+# fitted. Co-visibility is measured as the authors do: points along 50 of the current frame's rays,
+# over $[0.8\,D, D + 0.5$ m$]$, and for each keyframe the share of them inside its image.
+
+
+
+# %%
 @dataclasses.dataclass
 class Keyframe:
     """A mapped frame, kept in 5 bytes a pixel: colour (H, W, 3) uint8; depth (H, W) in the
@@ -625,6 +919,8 @@ def make_keyframe(colour, depth, c2w, depth_scale):
     return Keyframe(colour8, bits, c2w, depth_scale, valid_frac)
 
 
+
+# %%
 def covisible_points(frame, K, gen, *, pixels, points, near, behind):
     """Points (pixels points, 3) that stand for what the Keyframe sees: `points` along each
     of `pixels` rays with depth, over [near D, D + behind] (the authors' co-visibility test)."""
@@ -663,6 +959,20 @@ def select_window(overlap, size):
     return sorted(seeing.tolist()) + [len(overlap) - 1]
 
 
+
+# %% [markdown]
+# ### Mapping: one window, optimised jointly
+#
+# The first frame fixes the world: its pose is held and the map alone is fitted, for 1000
+# iterations (the authors'). Each later window runs Eq. (11) with the mapping weights for
+# `map_iters` iterations, with a fresh Adam whose rates differ for grids, decoders and poses. Once
+# more than four keyframes exist, every window pose but the oldest moves with the map (joint
+# refinement); the refined poses are written back into the keyframes, where later windows start
+# from them.
+
+
+
+# %%
 def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     """Optimise the map and the poses of the window's Keyframes (oldest first, the first n_fixed
     held) on map_pixels rays split evenly over them -> poses (B, 4, 4), the last loss."""
@@ -709,6 +1019,8 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     return orthonormalize(T).detach(), loss.item()
 
 
+
+# %%
 def choose_window(cfg, K, keyframes, frame, gen):
     """How much of the current frame (a Keyframe) each earlier Keyframe sees (B,), and the
     window select_window takes from that: keyframe indices, oldest first."""
@@ -743,7 +1055,18 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
     return poses[-1], loss
 
 
-# %% ---- The SLAM loop (paper Sec. 3.3) ----
+
+# %% [markdown]
+# ### The loop
+#
+# Sec. 3.3 as one generator: track every frame from its constant-velocity guess, map every
+# `map_every`-th and the last over its window, and report a `Step` a frame. The authors run
+# tracking and mapping in two processes that strictly alternate; one loop is the same algorithm.
+# Timing, printing and files are `run`'s, further down.
+
+
+
+# %%
 class Step(NamedTuple):
     """What the loop reports for a frame: its pose (4, 4), the tracking and mapping losses
     (None: not run) and the seconds each took."""
@@ -779,7 +1102,18 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
         yield Step(T, track_loss, map_loss, t1 - t0, time.perf_counter() - t1)
 
 
-# %% ---- Speed on a CPU: the stacked-slice lookup ----
+
+# %% [markdown]
+# ## Speed on a CPU: the stacked-slice lookup
+#
+# Not part of the paper. A CPU's 3-D `grid_sample` is not vectorised, its 2-D one is: stacking a
+# grid's z-slices into one tall image and blending two bilinear lookups along z gives the same
+# values (a test), 2.9 times faster for tracking and 2.1 times for mapping at the paper's settings
+# on a 2-core CPU. `run` hands it to the model on a CPU; the method above uses `trilinear`.
+
+
+
+# %%
 def trilinear_stacked(grid, t, align_corners, split):
     """The lookup `trilinear` does (tested equal; with align_corners, for t in [0, 1] only, as
     the periodic basis always is), faster on a CPU, whose 3-D sampler is not vectorised and
@@ -829,7 +1163,19 @@ def cpu_lookup(split):
     return functools.partial(trilinear_stacked, split=split)
 
 
-# %% ---- Data: the one scene layout (NICE-SLAM's Replica, plus scene.json) ----
+
+# %% [markdown]
+# ## Data: the one scene layout
+#
+# `dfslam.py` reads one layout, NICE-SLAM's Replica folders: `results/frame*.jpg|png` and
+# `depth*.png`, an optional `traj.txt` of ground-truth camera-to-world poses, `timestamps.txt`, and
+# `scene.json` with the camera, the bound and `Config` overrides. Other datasets are converted to
+# it once (`data/prepare_tum.py`, `data/prepare_scannet.py`), so their quirks stay out of the
+# method. Bad input raises `InputError`, which `main` prints as one line naming the file.
+
+
+
+# %%
 REPLICA_CAMERA = dict(  # NICE-SLAM's Replica renders
     H=680,
     W=1200,
@@ -870,6 +1216,8 @@ class Scene(NamedTuple):
     downscale: int = 1
 
 
+
+# %%
 def read_table(path, dtype=float):
     """A text table ('#' lines are comments) -> (N, columns), its errors naming the file."""
     try:
@@ -913,6 +1261,8 @@ def read_meta(path):
     return meta
 
 
+
+# %%
 def load_scene(path):
     """results/frame*.{png,jpg} and depth*.png, optional traj.txt (a camera-to-world 4x4 a line),
     timestamps.txt, scene.json (camera, bound, Config overrides) and mesh_gt.ply."""
@@ -953,6 +1303,51 @@ def frame_ids(cfg, scene):
     return ids[:cfg.frames or None]
 
 
+
+# %% [markdown]
+# Reading and preparing a scene. Frames are read one at a time; crop and downscale change the
+# intrinsics with the images, and a downscaled depth pixel is its block's middle reading, or none
+# where the block has a hole. Without a given bound, the map's box comes from frame 0's depth
+# plus a margin.
+
+
+
+# %%
+def pixel_blocks(image, crop, s, H, W):
+    """The s x s blocks of an image (H s + 2 crop, W s + 2 crop, ...) -> (H, W, s, s, channels)."""
+    inner = image[crop:crop + H * s, crop:crop + W * s]
+    return inner.reshape(H, s, W, s, -1).swapaxes(1, 2)
+
+
+def read_frame(scene, i):
+    """Colour (H, W, 3) in [0, 1] and depth (H, W) in metres of frame i, float32 tensors, cropped;
+    then s x s blocks averaged (colour) or, depth, the block's middle value where all are valid."""
+    colour_path = scene.colour_paths[i]
+    try:
+        colour = iio.imread(colour_path)[..., :3]
+        depth = iio.imread(scene.depth_paths[i])
+    except Exception as e:  # imageio raises many kinds; name the file, not the library
+        raise InputError(f"{colour_path} / {scene.depth_paths[i]}: unreadable ({e})")
+    colour = colour.astype(np.float32) / 255
+    depth = depth.astype(np.float32) / scene.depth_scale
+
+    e = scene.crop
+    s = scene.downscale
+    H, W = scene.H, scene.W
+    inner = (np.array(depth.shape) - 2 * e) // s
+    need(colour.shape[:2] == depth.shape and (inner == (H, W)).all(),
+         f"{colour_path}: colour {colour.shape[:2]} and depth {depth.shape} do not match the "
+         f"camera's {H}x{W}")
+
+    d = pixel_blocks(depth, e, s, H, W).reshape(H, W, -1)  # (H, W, s s)
+    middle = np.sort(d, -1)[..., s * s // 2]
+    depth = np.where(d.min(-1) > 0, middle, 0)  # a block with a hole has no depth
+    colour = pixel_blocks(colour, e, s, H, W).mean((2, 3))
+    return torch.from_numpy(colour), torch.from_numpy(depth)
+
+
+
+# %%
 def estimate_bound(depth, K, T0, margin):
     """A box (3, 2) around the camera and frame 0's back-projected depth (H, W), plus margin m."""
     v, u = torch.nonzero(depth > 0, as_tuple=True)
@@ -1003,40 +1398,17 @@ def prepare_scene(scene, cfg, log=print):
     return scene
 
 
-def pixel_blocks(image, crop, s, H, W):
-    """The s x s blocks of an image (H s + 2 crop, W s + 2 crop, ...) -> (H, W, s, s, channels)."""
-    inner = image[crop:crop + H * s, crop:crop + W * s]
-    return inner.reshape(H, s, W, s, -1).swapaxes(1, 2)
+
+# %% [markdown]
+# ## The trajectory: ATE, TUM files and the per-frame log
+#
+# The ATE RMSE aligns the estimated camera centres to the ground truth by a rotation and a
+# translation (Horn's method, no scale, as `evo_ape -a`), then takes the root of the mean squared
+# distance. Trajectories are written in TUM's format, scalar-last quaternions.
 
 
-def read_frame(scene, i):
-    """Colour (H, W, 3) in [0, 1] and depth (H, W) in metres of frame i, float32 tensors, cropped;
-    then s x s blocks averaged (colour) or, depth, the block's middle value where all are valid."""
-    colour_path = scene.colour_paths[i]
-    try:
-        colour = iio.imread(colour_path)[..., :3]
-        depth = iio.imread(scene.depth_paths[i])
-    except Exception as e:  # imageio raises many kinds; name the file, not the library
-        raise InputError(f"{colour_path} / {scene.depth_paths[i]}: unreadable ({e})")
-    colour = colour.astype(np.float32) / 255
-    depth = depth.astype(np.float32) / scene.depth_scale
 
-    e = scene.crop
-    s = scene.downscale
-    H, W = scene.H, scene.W
-    inner = (np.array(depth.shape) - 2 * e) // s
-    need(colour.shape[:2] == depth.shape and (inner == (H, W)).all(),
-         f"{colour_path}: colour {colour.shape[:2]} and depth {depth.shape} do not match the "
-         f"camera's {H}x{W}")
-
-    d = pixel_blocks(depth, e, s, H, W).reshape(H, W, -1)  # (H, W, s s)
-    middle = np.sort(d, -1)[..., s * s // 2]
-    depth = np.where(d.min(-1) > 0, middle, 0)  # a block with a hole has no depth
-    colour = pixel_blocks(colour, e, s, H, W).mean((2, 3))
-    return torch.from_numpy(colour), torch.from_numpy(depth)
-
-
-# %% ---- The trajectory: ATE, TUM files and the per-frame log ----
+# %%
 def align_rigid(src, dst):
     """R, t minimising sum |R src + t - dst|^2 over (N, 3), no scale (Horn; as evo_ape -a)."""
     mu_s = src.mean(0)
@@ -1073,6 +1445,8 @@ def tum_line(stamp, c2w):
     return f"{stamp} " + " ".join(f"{x:.9f}" for x in numbers)
 
 
+
+# %%
 def step_line(n, step, dist_cm):
     """One line of steps.txt: the frame, the tracking and mapping losses and ms, |t - t_gt| in
     cm (nan: not run, or no ground truth)."""
@@ -1091,7 +1465,17 @@ def read_steps(path):
     return {name: table[:, k] for k, name in enumerate(names)}
 
 
-# %% ---- Reconstruction: mesh, culling, re-rendered views, pictures ----
+
+# %% [markdown]
+# ## Reconstruction: mesh, culling, re-rendered views
+#
+# After the loop: marching cubes of $s$ at `mesh_voxel`, coloured by the colour decoder, with the
+# faces no input frame saw removed (the authors' culling); every `eval_every`-th input view
+# re-rendered at its estimated pose for depth L1 and PSNR, a few drawn; the trajectory from above.
+
+
+
+# %%
 def extract_mesh(model, bound, voxel, chunk):
     """Marching cubes of the SDF at `voxel` spacing inside bound (3, 2), one x-slice at a time ->
     verts (V, 3), faces (F, 3), vertex colours (V, 3) uint8 decoded from f_a(v)."""
@@ -1148,6 +1532,8 @@ def cull_unseen(verts, faces, views, K, tr):
     return used, remap.reshape(-1, 3)
 
 
+
+# %%
 def write_ply(path, verts, faces, colours=None):
     """Binary little-endian PLY: float x y z, uchar red green blue (if colours), triangles."""
     names = ["x", "y", "z"]
@@ -1220,6 +1606,8 @@ def read_ply(path):
     return verts, f.astype(np.int64), colours
 
 
+
+# %%
 def render_image(model, cfg, K, c2w, depth, gen):
     """Render every pixel with measured depth of one view -> colour (H, W, 3), depth (H, W)."""
     v, u = torch.nonzero(depth > 0, as_tuple=True)
@@ -1254,6 +1642,8 @@ def show_image(fig, ax, image, title, **style):
         fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
 
 
+
+# %%
 def draw_view(colour, rgb, depth, d_hat, tr, frame):
     """Input | rendered | error of one view (numpy: colour, rgb (H, W, 3) in [0, 1], depth,
     d_hat (H, W) metres) -> a Figure: colour above, depth below (viridis, in metres, both on
@@ -1311,6 +1701,8 @@ def draw_trajectory(est_t, gt_t, up):
     return fig
 
 
+
+# %%
 def input_views(scene, ids, poses):
     """(c2w (4, 4), depth (H, W) numpy) of each frame ids[n] at poses[n], read as needed."""
     for i, pose in zip(ids, poses):
@@ -1375,10 +1767,23 @@ def reconstruct(cfg, scene, ids, model, est, out_dir):
     return metrics
 
 
-# %% ---- Figures: each equation at work, drawn from the run's own map ----
-# Each figure has a function that computes its numbers (plain arrays, from a model, a Config
-# and the scene) and one that draws them as a matplotlib Figure; write_figures saves all six
-# under figures/. In a notebook, call either half on a finished run or on load_map's.
+
+# %% [markdown]
+# ## Figures: each equation at work, drawn from the run's own map
+#
+# Each figure has a function that computes its numbers (plain arrays, from a model, a `Config` and
+# the scene) and one that draws exactly those numbers as a matplotlib `Figure`; a `figure_of_`
+# function reads what a finished run needs, and `write_figures` saves all six under `figures/`. In
+# a notebook, call either half on a finished run, or on `load_map`'s.
+#
+# ### The factor grids on a slice (Sec. 3.1, Eq. (1))
+#
+# A horizontal slice through the objects: the height holding the most upright measured surface,
+# between the 15th and 85th percentile of heights, so that the floor and the ceiling are left out.
+# "Up" is the cameras' mean up vector.
+
+
+# %%
 def view_points(depth, c2w, K):
     """Every pixel's measured surface point (H, W, 3), world coordinates, of one view."""
     H, W = depth.shape
@@ -1437,6 +1842,15 @@ def mesh_section(verts, faces, axis, height):
     return np.take_along_axis(points, two[..., None], 1)  # (M, 2, 3)
 
 
+
+# %% [markdown]
+# On the slice: the coarsest and the finest basis level's channel (their tiles dashed), the
+# coefficient channel, their product $f$, and $s$ with its zero level beside the ground truth's
+# cross-section.
+
+
+
+# %%
 class GridSlice(NamedTuple):
     """The factor-grid figure's numbers on a horizontal slice, each image (n_b, n_a): world
     axes a, b across it; the coarsest and finest basis level's channel (its index in f)."""
@@ -1500,6 +1914,8 @@ def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
     )
 
 
+
+# %%
 def mark_tiles(ax, extent, origin, period):
     """Dashed lines where a basis level's tiles meet, inside extent (a_lo, a_hi, b_lo, b_hi)."""
     for edge in np.arange(origin[0], extent[1], period)[1:]:
@@ -1564,6 +1980,35 @@ def draw_factor_slice(g):
     return fig
 
 
+# %%
+def figure_of_grids(model, cfg, scene, ids, est):
+    """The factor-grid figure on a slice through the objects: at the height of most upright
+    surface in every eval_every-th view (at its estimated pose)."""
+    axis = up_axis(est)
+    heights = []
+    for n in range(0, len(ids), cfg.eval_every):
+        depth = read_frame(scene, ids[n])[1]
+        c2w = torch.tensor(est[n], dtype=torch.float32)
+        heights.append(upright_heights(depth, c2w, scene.K, axis).numpy())
+    height = slice_height(np.concatenate(heights))
+
+    gt_mesh = None
+    if scene.gt_mesh:
+        gt_mesh = read_ply(scene.gt_mesh)[:2]
+    return draw_factor_slice(factor_slice(model, axis, height, gt_mesh))
+
+
+
+# %% [markdown]
+# ### One ray through Eq. (2)-(4) and the losses' bands
+#
+# The ray through the valid pixel nearest the image centre, sampled as training samples it: $s$ at
+# each sample, coloured by the loss term that sees it, over the opacity, the transmittance and the
+# weights; $\sum_i w_i z_i$ is drawn where Eq. (4) puts it, beside the measured $D$.
+
+
+
+# %%
 class RayProfile(NamedTuple):
     """One ray's samples (S,) and what Eq. (2)-(4) and the loss bands make of them."""
     z: np.ndarray  # sample depths along the optical axis (m)
@@ -1627,6 +2072,8 @@ def ray_profile(model, cfg, K, depth, c2w, pixel, gen):
     )
 
 
+
+# %%
 def shade_bands(ax, r):
     """The truncation region D +- tr and its centre band, and the measured and rendered depth."""
     ax.axvspan(r.depth_m - r.tr, r.depth_m + r.tr, color="tab:orange", alpha=0.15)
@@ -1676,6 +2123,28 @@ def draw_ray(r, title):
     return fig
 
 
+def figure_of_ray(model, cfg, scene, ids, est, n):
+    """The central ray of frame ids[n] at its estimated pose, sampled as training does."""
+    dev = next(model.parameters()).device
+    depth = read_frame(scene, ids[n])[1].to(dev)
+    c2w = torch.tensor(est[n], dtype=torch.float32, device=dev)
+    gen = torch.Generator(dev).manual_seed(cfg.seed)
+    ray = ray_profile(model, cfg, scene.K, depth, c2w, central_pixel(depth), gen)
+    return draw_ray(ray, f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands")
+
+
+
+# %% [markdown]
+# ### Tracking one frame again (Eq. (11)-(12))
+#
+# A middle frame tracked again on the final map, from the two starts the question is about: Eq.
+# (12)'s guess from the two previous estimates, and the previous pose. Each iteration's loss and
+# its pose's error against the ground truth (the rotation's is the angle of the relative rotation,
+# $\arccos((\mathrm{tr}\,R - 1)/2)$).
+
+
+
+# %%
 class TrackTrace(NamedTuple):
     """Tracking one frame again, from each start: per iteration (starts, iters) the loss of
     Eq. (11) and the pose's error against the ground truth (nan without it)."""
@@ -1724,6 +2193,8 @@ def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
     )
 
 
+
+# %%
 def draw_tracking(t, title, budget):
     """TrackTrace -> a Figure: loss, translation and rotation error per iteration, a line a
     start, the kept iteration starred and the run's budget of iterations dotted."""
@@ -1752,6 +2223,40 @@ def draw_tracking(t, title, budget):
     return fig
 
 
+def figure_of_tracking(model, cfg, scene, ids, est, n):
+    """Frame ids[n] tracked again on the final map, from Eq. (12)'s guess and from the previous
+    pose, for 1.5 x the run's iterations; None before the third frame."""
+    if n < 2:
+        return None
+    dev = next(model.parameters()).device
+    frame = [t.to(dev) for t in read_frame(scene, ids[n])]
+    previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
+    before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
+    starts = {
+        "constant velocity, Eq. (12)": const_velocity(previous, before),
+        "the previous pose": previous,
+    }
+    truth = None
+    if scene.poses is not None and np.isfinite(scene.poses[ids[n]]).all():
+        truth = scene.poses[ids[n]]
+
+    budget = track_iters(cfg, n)
+    iters = budget + budget // 2  # past the budget: does either start still improve?
+    trace = tracking_trace(model, cfg, scene.K, frame, starts, truth, iters=iters, seed=cfg.seed)
+    title = f"Tracking (Eq. 11-12): frame {ids[n]} again on the final map"
+    return draw_tracking(trace, title, budget)
+
+
+
+# %% [markdown]
+# ### The mapping window (Sec. 3.3)
+#
+# The last keyframe's window: how much of it each earlier keyframe sees, which `select_window`
+# takes, and the cameras from above, an arrow along each optical axis.
+
+
+
+# %%
 def read_keyframes(scene, ids, est, mapped):
     """Keyframes of the run's mapped frames (positions in ids) at their estimated poses."""
     keyframes = []
@@ -1785,6 +2290,8 @@ def window_choice(cfg, K, keyframes, frames, gen):
     )
 
 
+
+# %%
 def draw_window(w, up, map_window):
     """WindowChoice -> a Figure: the co-visibility bars, the window's in orange, beside a top
     view (across world axis `up`) of the keyframe cameras, the window's highlighted."""
@@ -1847,6 +2354,28 @@ def draw_window(w, up, map_window):
     return fig
 
 
+def figure_of_window(cfg, scene, ids, est, steps):
+    """The last keyframe's mapping window, from the run's mapped frames (steps.txt) at their
+    estimated poses; None with fewer than two keyframes."""
+    mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
+    if len(mapped) < 2:
+        return None
+    keyframes = read_keyframes(scene, ids, est, mapped)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    w = window_choice(cfg, scene.K, keyframes, [ids[n] for n in mapped], gen)
+    return draw_window(w, up_axis(est), cfg.map_window)
+
+
+
+# %% [markdown]
+# ### The run at a glance
+#
+# From `steps.txt`: each frame's camera error as printed and after the ATE's alignment, the
+# tracking loss and the mapping loss. Where a long run goes wrong shows here.
+
+
+
+# %%
 def draw_glance(steps, aligned_cm):
     """A run's steps.txt columns (read_steps) and the per-frame aligned error (N,) or None ->
     a Figure: the error, the tracking loss and the mapping loss against the frame."""
@@ -1875,6 +2404,27 @@ def draw_glance(steps, aligned_cm):
     return fig
 
 
+def figure_of_glance(scene, ids, est, steps):
+    """The run at a glance, with each frame's aligned error where there is ground truth."""
+    errors = None
+    if scene.poses is not None:
+        gt = scene.poses[ids]
+        ok = np.isfinite(gt).all((1, 2))
+        errors = np.full(len(est), np.nan)  # (N,) cm
+        errors[ok] = aligned_errors(est[ok, :3, 3], gt[ok, :3, 3])
+    return draw_glance(steps, errors)
+
+
+
+# %% [markdown]
+# ### Model size against scene size (Fig. 7)
+#
+# `SceneModel`'s parameters on cubes of 1 to 40 m stay the same, since the basis is tiled; a dense
+# grid of as many channels, with cells as fine as the geometry's finest, grows with the volume.
+
+
+
+# %%
 def model_sizes(cfg, cell, sides=(1, 2, 5, 10, 20, 40)):
     """SceneModel's parameters on cubes of these sides (m), and those of a dense grid of as
     many channels with `cell`-metre cells -> (sides, ours, dense)."""
@@ -1902,59 +2452,20 @@ def draw_model_sizes(sides, ours, dense, cell_cm):
     return fig
 
 
-def figure_of_grids(model, cfg, scene, ids, est):
-    """The factor-grid figure on a slice through the objects: at the height of most upright
-    surface in every eval_every-th view (at its estimated pose)."""
-    axis = up_axis(est)
-    heights = []
-    for n in range(0, len(ids), cfg.eval_every):
-        depth = read_frame(scene, ids[n])[1]
-        c2w = torch.tensor(est[n], dtype=torch.float32)
-        heights.append(upright_heights(depth, c2w, scene.K, axis).numpy())
-    height = slice_height(np.concatenate(heights))
-
-    gt_mesh = None
-    if scene.gt_mesh:
-        gt_mesh = read_ply(scene.gt_mesh)[:2]
-    return draw_factor_slice(factor_slice(model, axis, height, gt_mesh))
+def figure_of_model_size(cfg, bound):
+    """Fig. 7 against a dense grid with this map's finest geometry cells (M / scene_reso_g)."""
+    cell = np.ptp(np.asarray(bound, dtype=float), 1).max() / cfg.scene_reso_g  # metres
+    return draw_model_sizes(*model_sizes(cfg, cell), 100 * cell)
 
 
-def figure_of_tracking(model, cfg, scene, ids, est, n):
-    """Frame ids[n] tracked again on the final map, from Eq. (12)'s guess and from the previous
-    pose, for 1.5 x the run's iterations; None before the third frame."""
-    if n < 2:
-        return None
-    dev = next(model.parameters()).device
-    frame = [t.to(dev) for t in read_frame(scene, ids[n])]
-    previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
-    before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
-    starts = {
-        "constant velocity, Eq. (12)": const_velocity(previous, before),
-        "the previous pose": previous,
-    }
-    truth = None
-    if scene.poses is not None and np.isfinite(scene.poses[ids[n]]).all():
-        truth = scene.poses[ids[n]]
 
-    budget = track_iters(cfg, n)
-    iters = budget + budget // 2  # past the budget: does either start still improve?
-    trace = tracking_trace(model, cfg, scene.K, frame, starts, truth, iters=iters, seed=cfg.seed)
-    title = f"Tracking (Eq. 11-12): frame {ids[n]} again on the final map"
-    return draw_tracking(trace, title, budget)
+# %% [markdown]
+# All six, for a finished run: the ray and the tracked frame are the frame nearest the middle of
+# the run that has depth.
 
 
-def figure_of_window(cfg, scene, ids, est, steps):
-    """The last keyframe's mapping window, from the run's mapped frames (steps.txt) at their
-    estimated poses; None with fewer than two keyframes."""
-    mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
-    if len(mapped) < 2:
-        return None
-    keyframes = read_keyframes(scene, ids, est, mapped)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    w = window_choice(cfg, scene.K, keyframes, [ids[n] for n in mapped], gen)
-    return draw_window(w, up_axis(est), cfg.map_window)
 
-
+# %%
 def middle_frame(scene, ids):
     """The position in ids nearest the middle whose frame has depth, from 2 on where there
     are 3 frames (tracking's Eq. (12) needs two before); the first frame has depth."""
@@ -1968,33 +2479,6 @@ def middle_frame(scene, ids):
             if (depth > 0).any():
                 return n
     return 0
-
-
-def figure_of_ray(model, cfg, scene, ids, est, n):
-    """The central ray of frame ids[n] at its estimated pose, sampled as training does."""
-    dev = next(model.parameters()).device
-    depth = read_frame(scene, ids[n])[1].to(dev)
-    c2w = torch.tensor(est[n], dtype=torch.float32, device=dev)
-    gen = torch.Generator(dev).manual_seed(cfg.seed)
-    ray = ray_profile(model, cfg, scene.K, depth, c2w, central_pixel(depth), gen)
-    return draw_ray(ray, f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands")
-
-
-def figure_of_glance(scene, ids, est, steps):
-    """The run at a glance, with each frame's aligned error where there is ground truth."""
-    errors = None
-    if scene.poses is not None:
-        gt = scene.poses[ids]
-        ok = np.isfinite(gt).all((1, 2))
-        errors = np.full(len(est), np.nan)  # (N,) cm
-        errors[ok] = aligned_errors(est[ok, :3, 3], gt[ok, :3, 3])
-    return draw_glance(steps, errors)
-
-
-def figure_of_model_size(cfg, bound):
-    """Fig. 7 against a dense grid with this map's finest geometry cells (M / scene_reso_g)."""
-    cell = np.ptp(np.asarray(bound, dtype=float), 1).max() / cfg.scene_reso_g  # metres
-    return draw_model_sizes(*model_sizes(cfg, cell), 100 * cell)
 
 
 def write_figures(model, cfg, scene, ids, est, out_dir):
@@ -2016,7 +2500,17 @@ def write_figures(model, cfg, scene, ids, est, out_dir):
     return list(drawn)
 
 
-# %% ---- Running a scene, and the command line ----
+
+# %% [markdown]
+# ## Running a scene
+#
+# `run` is the loop with what a user needs around it: the device, the model, a line printed a
+# frame, and `traj_est.txt` and `steps.txt` written frame by frame, so an interrupted run keeps
+# what it did.
+
+
+
+# %%
 def pick_device(name):
     """The device named, or for 'auto' the first of cuda, mps, cpu that is available."""
     mps = getattr(torch.backends, "mps", None)
@@ -2084,6 +2578,8 @@ def speed_metrics(cfg, steps, wall):
     }
 
 
+
+# %%
 def run(cfg, scene, out_dir, log=print):
     """The SLAM loop over a prepared scene, writing traj_est.txt and steps.txt (a line a frame,
     flushed: an interrupted run keeps what it did) and printing a line a frame. Returns the
@@ -2134,6 +2630,18 @@ def run(cfg, scene, out_dir, log=print):
     return metrics, model, est
 
 
+
+# %% [markdown]
+# ## The command line
+#
+# One flag a `Config` field, its comment as the help; `scene.json`'s `config` sets fields, flags
+# override that. `main` runs a scene, reconstructs, and writes the metrics and figures; bad input
+# exits with status 2 and one line. The last cell runs `main` only when Python runs this file as a
+# program, not when a notebook kernel runs the cells.
+
+
+
+# %%
 def field_notes():
     """Each Config field's comment, for its flag's help; {} where the source is not at hand
     (a cell pasted into a notebook, or a class made by exec)."""
@@ -2183,6 +2691,8 @@ def build_parser():
     return ap
 
 
+
+# %%
 def field_value(default, value):
     """A value for a Config field from JSON: lists become tuples; loss weights may be a list of
     five or a dict of the ones to change ({"sdf_centre": 6000})."""
@@ -2219,6 +2729,8 @@ def load_map(path):
     return model, cfg, saved["poses"].numpy()
 
 
+
+# %%
 def summary(m, name, out):
     """The closing table: a row like the paper's Table 1 (+ PSNR, ATE), then speed and size."""
     cols = [k for k in ("depth_l1_cm", "psnr_db", "ate_rmse_cm") if k in m]
@@ -2271,6 +2783,8 @@ def main(argv=None):
     return 0
 
 
+
+# %%
 def run_as_a_program():
     """True when Python runs this file as a program (python dfslam.py ..., or IPython's %run),
     whose command line sys.argv holds. A Jupyter kernel also runs a notebook's cells as

@@ -11,6 +11,7 @@ import inspect
 import json
 import math
 import os
+import re
 import shutil
 import sys
 
@@ -2085,18 +2086,33 @@ def code_names(code):
     return names
 
 
-def test_each_cell_pasted_in_order_uses_only_what_the_cells_above_define():
-    """Run dfslam.py's `# %%` cells one at a time, as a notebook does: every function a cell
-    defines calls only what this cell and the cells above have defined."""
+def file_cells():
+    """dfslam.py's cells as Jupytext's percent format reads them: (kind, text) in order, kind
+    "markdown" (the text without its comment marks) or "code"; the first cell is the header."""
     with open(dfslam.__file__) as f:
-        source = f.read()
-    cells = source.split("\n# %% ----")
-    assert len(cells) == 15
+        lines = f.read().splitlines()
+    cells = [["code", []]]
+    for line in lines:
+        if line.startswith("# %%"):
+            kind = "markdown" if "[markdown]" in line else "code"
+            cells.append([kind, []])
+            continue
+        if cells[-1][0] == "markdown":
+            line = line[2:] if line.startswith("# ") else line.lstrip("#")
+        cells[-1][1].append(line)
+    return [(kind, "\n".join(text).strip("\n")) for kind, text in cells]
+
+
+def test_each_cell_pasted_in_order_uses_only_what_the_cells_above_define():
+    """Run dfslam.py's code cells one at a time, as a notebook does: every function a cell
+    defines calls only what this cell and the cells above have defined."""
+    cells = [text for kind, text in file_cells() if kind == "code"]
+    assert len(cells) >= 40
     top_level = {name for name in vars(dfslam) if not name.startswith("__")}
     namespace = {"__name__": "notebook"}
     for k, cell in enumerate(cells):
         filename = f"<cell {k}>"
-        exec(compile(cell if k == 0 else "# %% ----" + cell, filename, "exec"), namespace)
+        exec(compile(cell, filename, "exec"), namespace)
         for obj in list(namespace.values()):
             functions = [obj]
             if inspect.isclass(obj):
@@ -2105,6 +2121,71 @@ def test_each_cell_pasted_in_order_uses_only_what_the_cells_above_define():
                 if inspect.isfunction(fn) and fn.__code__.co_filename == filename:
                     later = (code_names(fn.__code__) & top_level) - set(namespace)
                     assert not later, (fn.__name__, later)
+
+
+def cited_equations(text):
+    """The equation numbers a text cites as "Eq. (k)", "Eq. (j)-(k)" or "Eq. j-k"."""
+    cited = set()
+    for first, last in re.findall(r"Eq\. \(?(\d+)\)?(?:-\(?(\d+)\)?)?", text):
+        cited |= set(range(int(first), int(last or first) + 1))
+    return cited
+
+
+def test_every_equation_is_stated_in_the_markdown_just_before_the_code_that_first_cites_it():
+    """Eq. (1)-(12), each as LaTeX numbered \\tag{k} once, in the paper's order, in the last
+    markdown cell before the first code cell whose code or comments cite it."""
+    cells = file_cells()
+    tags = []
+    for kind, text in cells:
+        if kind == "markdown":
+            tags += [int(k) for k in re.findall(r"\\tag\{(\d+)\}", text)]
+    assert tags == list(range(1, 13))
+
+    for k in range(1, 13):
+        citing = [n for n, (kind, text) in enumerate(cells)
+                  if kind == "code" and k in cited_equations(text)]
+        assert citing, f"no code cites Eq. ({k})"
+        before = [text for kind, text in cells[:citing[0]] if kind == "markdown"]
+        assert before and f"\\tag{{{k}}}" in before[-1], k
+
+
+def test_every_cell_is_short_enough_to_see_whole_and_sections_open_with_markdown():
+    cells = file_cells()
+    for kind, text in cells:
+        first = text.splitlines()[0] if text else ""
+        assert len(text.splitlines()) <= 80, (kind, first)
+    headings = [text for kind, text in cells if kind == "markdown" and text.startswith("#")]
+    assert len(headings) >= 20
+    for section in ("Sec. 3.1", "Sec. 3.2", "Sec. 3.3", "Figures", "The command line"):
+        assert any(section in text.splitlines()[0] for text in headings), section
+
+
+def markdown_math(text):
+    """The LaTeX of a markdown text: each $$ display $$ and each inline $...$."""
+    display = re.findall(r"\$\$(.+?)\$\$", text, flags=re.S)
+    rest = re.sub(r"\$\$(.+?)\$\$", "", text, flags=re.S)
+    inline = re.findall(r"\$([^$]+)\$", rest)
+    return display + inline
+
+
+def test_the_markdown_math_is_latex_that_parses():
+    """Each formula of the markdown cells through matplotlib's TeX parser (a strict subset of
+    what Jupyter's MathJax renders; \\tag, MathJax's numbering, is taken off first)."""
+    from matplotlib.mathtext import MathTextParser
+    parser = MathTextParser("path")
+    formulas = []
+    for kind, text in file_cells():
+        if kind == "markdown":
+            formulas += markdown_math(text)
+    assert len(formulas) > 60
+    for tex in formulas:
+        tex = re.sub(r"\\tag\{\d+\}", "", tex)
+        tex = " ".join(tex.split())
+        try:
+            parser.parse(f"${tex}$")
+        except ValueError as e:
+            pytest.fail(f"{tex}: {e}")
+
 
 def readme_python(heading):
     """The first python code block after a README heading."""
@@ -2126,7 +2207,7 @@ def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippe
         os.symlink(os.path.join(HERE, name), tmp_path / name)
     notebook = jupytext.read(os.path.join(HERE, "dfslam.py"))
     n_cells = len(notebook.cells)
-    assert n_cells >= 15
+    assert [c.cell_type for c in notebook.cells] == [kind for kind, _ in file_cells()]
     notebook.cells.append(nbformat.v4.new_code_cell(readme_python("In a notebook")))
     glance = 'dfslam.draw_glance(dfslam.read_steps("out/nb/steps.txt"), None)'
     notebook.cells.append(nbformat.v4.new_code_cell(glance))
@@ -2136,9 +2217,19 @@ def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippe
 
     def images(cell):
         return [o for o in cell.outputs if "image/png" in o.get("data", {})]
-    assert all(not images(cell) for cell in notebook.cells[:n_cells])  # the file draws nothing
+    code = [cell for cell in notebook.cells[:n_cells] if cell.cell_type == "code"]
+    assert all(not images(cell) for cell in code)  # the file draws nothing
     assert images(notebook.cells[-2]) and images(notebook.cells[-1])
     assert sorted(os.listdir(tmp_path / "out" / "nb" / "figures")) == [f"{n}.png" for n in FIGURES]
+
+    # As HTML (nbconvert, as Jupyter shows it): the markdown becomes headings and text, and the
+    # LaTeX reaches MathJax untouched, each equation with its number.
+    nbconvert = pytest.importorskip("nbconvert")
+    html, _ = nbconvert.HTMLExporter().from_notebook_node(notebook)
+    assert html.count('class="jp-Cell jp-MarkdownCell') == n_cells - len(code)
+    for k in range(1, 13):
+        assert f"\\tag{{{k}}}" in html, k
+    assert "<h2" in html and "Sec. 3.1: dictionary factors" in html
 
 
 def test_loss_weights_from_scene_json_as_a_list_or_by_name():
