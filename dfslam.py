@@ -1657,15 +1657,18 @@ def draw_view(colour, rgb, depth, d_hat, tr, frame):
 
     fig = Figure(figsize=(11, 5.6))
     axes = fig.subplots(2, 3)
+
     show_image(fig, axes[0, 0], np.clip(colour, 0, 1), "input colour")
     show_image(fig, axes[0, 1], np.clip(rgb, 0, 1), "rendered colour, Eq. (6)")
     show_image(fig, axes[0, 2], colour_error, "|colour error| (mean of R, G, B)",
                cmap="viridis", vmin=0, vmax=0.25)
+
     depth_scale = dict(cmap="viridis", vmin=0, vmax=far)
     show_image(fig, axes[1, 0], depth_shown, "input depth [m]", **depth_scale)
     show_image(fig, axes[1, 1], d_hat_shown, "rendered depth [m], Eq. (4)", **depth_scale)
     show_image(fig, axes[1, 2], depth_error, "|depth error| [cm]",
                cmap="viridis", vmin=0, vmax=200 * tr)
+
     fig.suptitle(f"Frame {frame} re-rendered at its estimated pose")
     fig.subplots_adjust(left=0.01, right=0.95, bottom=0.02, top=0.88, wspace=0.12, hspace=0.22)
     return fig
@@ -1688,10 +1691,12 @@ def draw_trajectory(est_t, gt_t, up):
 
     fig = Figure(figsize=(6, 5.4))
     ax = fig.subplots()
+
     ax.plot(gt_t[:, a], gt_t[:, b], color="0.15", lw=1.5, label="ground truth")
     ax.plot(aligned[:, a], aligned[:, b], color="tab:orange", lw=1.5,
             label="estimate, aligned (rotation + translation)")
     ax.plot(gt_t[0, a], gt_t[0, b], "o", color="0.15", label="first frame")
+
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel(f"{'xyz'[a]} [m]")
     ax.set_ylabel(f"{'xyz'[b]} [m]")
@@ -1877,6 +1882,7 @@ def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
     along_a = np.arange(bound[a, 0] + step / 2, bound[a, 1], step)
     along_b = np.arange(bound[b, 0] + step / 2, bound[b, 1], step)
     grid_b, grid_a = np.meshgrid(along_b, along_a, indexing="ij")  # (n_b, n_a)
+
     x = np.zeros((*grid_a.shape, 3))
     x[..., a] = grid_a
     x[..., b] = grid_b
@@ -1888,6 +1894,7 @@ def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
         basis = grids.basis_features(points)  # (P, C)
         coeff = grids.coeff_features(points)  # (P, C)
         sdf = model.sdf(points)  # (P,)
+
     ends = np.cumsum([g.shape[1] for g in grids.basis]) - 1  # each level's last channel
     coarse = int(ends[0])  # the last: the first channels are the smoothest atoms
     fine = int(ends[-1])
@@ -1898,6 +1905,7 @@ def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
     section = None
     if gt_mesh is not None:
         section = mesh_section(*gt_mesh, axis, height)[..., [a, b]]
+
     periods = grids.periods.tolist()
     return GridSlice(
         axes=(a, b),
@@ -1934,6 +1942,7 @@ def draw_factor_slice(g):
     origin = (g.extent[0], g.extent[2])
     style = dict(extent=g.extent, origin="lower", cmap="viridis")
     coarse, fine = g.channels
+
     panels = [
         (g.basis_coarse, f"coarsest basis level, b channel {coarse}\ntile {g.periods[0]:.2f} m"),
         (g.basis_fine, f"finest basis level, b channel {fine}\ntile {g.periods[1]:.2f} m"),
@@ -1944,6 +1953,7 @@ def draw_factor_slice(g):
         shown = ax.imshow(values, **style)
         fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.03)
         ax.set_title(title, fontsize=10)
+
     mark_tiles(axes[0, 0], g.extent, origin, g.periods[0])
     mark_tiles(axes[0, 1], g.extent, origin, g.periods[1])
 
@@ -1958,11 +1968,13 @@ def draw_factor_slice(g):
     )
     fig.colorbar(shown, ax=sdf_ax, fraction=0.046, pad=0.03)
     sdf_ax.set_title("s(x) = MLP_g(f_g(x)) [tr], Eq. (1)\nzero level black", fontsize=10)
+
     level_ax = axes[1, 2]
     level_ax.set_title("zero level of s against the ground truth", fontsize=10)
     for ax in (sdf_ax, level_ax):
         zero = dict(levels=[0], colors="black", linewidths=1)
         ax.contour(g.sdf, extent=g.extent, **zero)
+
     if g.section is not None:
         level_ax.add_collection(LineCollection(g.section, colors="tab:orange", linewidths=1,
                                                label="ground-truth mesh"))
@@ -1970,9 +1982,11 @@ def draw_factor_slice(g):
     level_ax.set_xlim(g.extent[:2])
     level_ax.set_ylim(g.extent[2:])
     level_ax.set_aspect("equal")
+
     for ax in axes.flat:
         ax.set_xlabel(f"{names[g.axes[0]]} [m]", fontsize=9)
         ax.set_ylabel(f"{names[g.axes[1]]} [m]", fontsize=9)
+
     vertical = names[3 - sum(g.axes)]
     fig.suptitle(f"Factor grids (Sec. 3.1, Eq. 1): the geometry field on the slice "
                  f"{vertical} = {g.height:.2f} m")
@@ -2046,9 +2060,11 @@ def ray_profile(model, cfg, K, depth, c2w, pixel, gen):
     depth_m = depth[v, u][None]  # (1,)
     with torch.no_grad():
         _, d_hat, sdf, z = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
+
     nodes = z_nodes(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
                     halfwidth=cfg.surf_halfwidth, tr=cfg.tr)
     surface = torch.argsort(nodes, dim=-1, stable=True) >= cfg.n_strat  # jitter keeps the order
+
     alpha = opacity(sdf, cfg.beta)
     bands = sample_masks(z, depth_m, tr=cfg.tr, centre_band=cfg.centre_band)
 
@@ -2088,36 +2104,45 @@ def draw_ray(r, title):
     alpha, transmittance and weights; the whole ray on the left, D +- 2.5 tr on the right."""
     fig = Figure(figsize=(13, 7))
     axes = fig.subplots(2, 2, sharex="col")
+
     terms = [
         (r.free, "tab:blue", "free space, Eq. (9)"),
         (r.centre, "tab:red", "SDF centre band, Eq. (10)"),
         (r.tail, "tab:orange", "SDF tail, Eq. (10)"),
         (~(r.free | r.centre | r.tail), "0.6", "no SDF term"),
     ]
+
     for column in range(2):
         top = axes[0, column]
         bottom = axes[1, column]
         for ax in (top, bottom):
             shade_bands(ax, r)
+
         top.plot(r.z, r.sdf, color="0.7", lw=1)
         for mask, colour, label in terms:
             top.plot([], [], "s", color=colour, label=label)  # the legend's entry
             for kind, marker in ((False, "o"), (True, "D")):
                 keep = mask & (r.surface == kind)
                 top.plot(r.z[keep], r.sdf[keep], marker, color=colour, ms=5)
+
         top.set_ylim(-1.6, 1.6)
         top.set_ylabel("s [tr]")
+
         bottom.plot(r.z, r.alpha, ".-", color="tab:purple", label="alpha, Eq. (2)")
         bottom.plot(r.z, r.trans, ".-", color="tab:gray", label="transmittance")
         bottom.plot(r.z, r.weights, ".-", color="tab:green", label="w, Eq. (3)")
         bottom.set_xlabel("z [m]")
+
     near = 2.5 * r.tr
     axes[1, 1].set_xlim(r.depth_m - near, r.depth_m + near)
+
     axes[0, 0].set_title("the whole ray (dots: stratified, diamonds: surface samples)")
-    axes[0, 1].set_title(f"near the surface: D +- tr shaded, centre band "
-                         f"+- {r.centre_band} tr darker")
+    axes[0, 1].set_title(f"near the surface: D ± tr shaded, centre band "
+                         f"± {r.centre_band} tr darker")
+
     axes[0, 1].legend(fontsize=8, loc="lower left")
     axes[1, 1].legend(fontsize=8, loc="upper right")
+
     fig.suptitle(title)
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.08, top=0.88, wspace=0.15, hspace=0.1)
     return fig
@@ -2129,6 +2154,7 @@ def figure_of_ray(model, cfg, scene, ids, est, n):
     depth = read_frame(scene, ids[n])[1].to(dev)
     c2w = torch.tensor(est[n], dtype=torch.float32, device=dev)
     gen = torch.Generator(dev).manual_seed(cfg.seed)
+
     ray = ray_profile(model, cfg, scene.K, depth, c2w, central_pixel(depth), gen)
     return draw_ray(ray, f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands")
 
@@ -2176,6 +2202,7 @@ def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
         for T, loss in steps:
             row.append((T.cpu().double().numpy(), loss.item()))
         rows.append(row)
+
     poses = np.array([[T for T, _ in row] for row in rows])  # (starts, iters, 4, 4)
     loss = np.array([[value for _, value in row] for row in rows])  # (starts, iters)
 
@@ -2200,11 +2227,13 @@ def draw_tracking(t, title, budget):
     start, the kept iteration starred and the run's budget of iterations dotted."""
     fig = Figure(figsize=(13, 4.4))
     axes = fig.subplots(1, 3)
+
     series = [
         (t.loss, "loss, Eq. (11)"),
         (t.trans_cm, "|t - t_gt| [cm]"),
         (t.rot_deg, "rotation error [degrees]"),
     ]
+
     steps = np.arange(1, t.loss.shape[1] + 1)
     for ax, (values, label) in zip(axes, series):
         for k, name in enumerate(t.starts):
@@ -2212,12 +2241,15 @@ def draw_tracking(t, title, budget):
             kept = t.kept[k]
             colour = line.get_color()
             ax.plot(steps[kept], values[k, kept], "*", ms=14, color=colour)
+
         ax.axvline(budget, color="0.4", ls=":", label=f"the run's {budget} iterations")
         ax.set_xlabel("iteration")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
+
     axes[0].set_yscale("log")
     axes[0].legend(fontsize=8)
+
     fig.suptitle(title + " (stars: the lowest loss, the pose tracking keeps)")
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.13, top=0.85, wspace=0.3)
     return fig
@@ -2228,14 +2260,17 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
     pose, for 1.5 x the run's iterations; None before the third frame."""
     if n < 2:
         return None
+
     dev = next(model.parameters()).device
     frame = [t.to(dev) for t in read_frame(scene, ids[n])]
     previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
     before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
+
     starts = {
         "constant velocity, Eq. (12)": const_velocity(previous, before),
         "the previous pose": previous,
     }
+
     truth = None
     if scene.poses is not None and np.isfinite(scene.poses[ids[n]]).all():
         truth = scene.poses[ids[n]]
@@ -2297,9 +2332,11 @@ def draw_window(w, up, map_window):
     view (across world axis `up`) of the keyframe cameras, the window's highlighted."""
     fig = Figure(figsize=(13, 5))
     bars, top = fig.subplots(1, 2, width_ratios=(1.3, 1))
+
     chosen = np.isin(np.arange(len(w.overlap)), w.window)
     colours = np.where(chosen, "tab:orange", "0.65")
     width = 0.8 * np.diff(w.frames).min()
+
     bars.bar(w.frames[:-1], w.overlap, width=width, color=colours)
     bars.bar(
         w.frames[-2],
@@ -2310,6 +2347,7 @@ def draw_window(w, up, map_window):
         hatch="//",
         label="the last keyframe: always in",
     )
+
     bars.set_xlabel("keyframe (frame number)")
     bars.set_ylabel("co-visibility: share of its points seen")
     bars.set_title(f"|W| - 2 = {map_window - 2} most co-visible + the last keyframe "
@@ -2319,6 +2357,7 @@ def draw_window(w, up, map_window):
     a, b = [k for k in range(3) if k != up]
     span = np.ptp(w.centres[:, [a, b]], 0).max()
     arrow = 0.15 * max(span, 0.1)  # metres
+
     current = np.arange(len(w.frames)) == len(w.frames) - 1
     earlier = np.append(~chosen, False)
     groups = [
@@ -2326,6 +2365,7 @@ def draw_window(w, up, map_window):
         (np.append(chosen, False), "tab:orange", "in the window"),
         (current, "tab:red", f"frame {w.frames[-1]}"),
     ]
+
     for keep, colour, label in groups:
         c = w.centres[keep][:, [a, b]]
         f = w.forward[keep][:, [a, b]]
@@ -2340,26 +2380,31 @@ def draw_window(w, up, map_window):
             label=label,
         )
         top.plot(c[:, 0], c[:, 1], "o", color=colour, ms=3)
+
     tips = w.centres + arrow * w.forward
     tips = tips[:, [a, b]]
     top.update_datalim(tips)  # the arrows' tips inside the axes too
     top.autoscale_view()
+
     top.set_aspect("equal", adjustable="datalim")
     top.set_xlabel(f"{'xyz'[a]} [m]")
     top.set_ylabel(f"{'xyz'[b]} [m]")
     top.set_title("keyframe cameras, top view (arrows: viewing direction)", fontsize=10)
     top.legend(fontsize=8)
+
     fig.suptitle("Mapping window (Sec. 3.3): which keyframes are optimised with this one")
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.12, top=0.85, wspace=0.2)
     return fig
 
 
+# %%
 def figure_of_window(cfg, scene, ids, est, steps):
     """The last keyframe's mapping window, from the run's mapped frames (steps.txt) at their
     estimated poses; None with fewer than two keyframes."""
     mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
     if len(mapped) < 2:
         return None
+
     keyframes = read_keyframes(scene, ids, est, mapped)
     gen = torch.Generator().manual_seed(cfg.seed)
     w = window_choice(cfg, scene.K, keyframes, [ids[n] for n in mapped], gen)
@@ -2381,6 +2426,7 @@ def draw_glance(steps, aligned_cm):
     a Figure: the error, the tracking loss and the mapping loss against the frame."""
     fig = Figure(figsize=(12, 7.5))
     error, track, mapping = fig.subplots(3, 1, sharex=True)
+
     frame = steps["frame"] + 1  # as the per-frame line counts
     error.plot(frame, steps["dist_cm"], color="tab:blue", label="|t - t_gt| (as printed)")
     if aligned_cm is not None:
@@ -2389,16 +2435,20 @@ def draw_glance(steps, aligned_cm):
                    label=f"after alignment (ATE RMSE {rmse:.2f} cm)")
     error.set_ylabel("camera error [cm]")
     error.legend(fontsize=8)
+
     track.plot(frame, steps["track_loss"], ".", ms=3, color="tab:green")
     track.set_ylabel("tracking loss, Eq. (11)")
+
     mapped = ~np.isnan(steps["map_loss"])
     mapping.plot(frame[mapped], steps["map_loss"][mapped], "o-", ms=3, color="tab:purple")
     mapping.set_ylabel("mapping loss, Eq. (11)")
     mapping.set_xlabel("frame")
+
     for ax in (track, mapping):
         ax.set_yscale("log")
     for ax in (error, track, mapping):
         ax.grid(alpha=0.3)
+
     fig.suptitle("The run at a glance (Sec. 3.3): every frame's error and losses")
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.07, top=0.93, hspace=0.12)
     return fig
@@ -2440,14 +2490,17 @@ def draw_model_sizes(sides, ours, dense, cell_cm):
     """model_sizes' numbers -> a Figure, both axes logarithmic, as the paper's Fig. 7."""
     fig = Figure(figsize=(6.5, 4.8))
     ax = fig.subplots()
+
     ax.loglog(sides, ours, "o-", color="tab:orange", label="factor grids + decoders (this model)")
     ax.loglog(sides, dense, "s--", color="0.3",
               label=f"dense grid, {cell_cm:.1f} cm cells, same channels")
+
     ax.set_xlabel("side of a cubic scene [m]")
     ax.set_ylabel("parameters")
     ax.set_title("Model size against scene size (Fig. 7)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
+
     fig.subplots_adjust(left=0.14, right=0.97, bottom=0.12, top=0.92)
     return fig
 
@@ -2486,6 +2539,7 @@ def write_figures(model, cfg, scene, ids, est, out_dir):
     steps.txt) as figures/NAME.png -> the names drawn. The map is read, never changed."""
     steps = read_steps(os.path.join(out_dir, "steps.txt"))
     n = middle_frame(scene, ids)  # the ray's and the tracked frame
+
     figures = {
         "factor_grids": figure_of_grids(model, cfg, scene, ids, est),
         "ray": figure_of_ray(model, cfg, scene, ids, est, n),
@@ -2494,6 +2548,7 @@ def write_figures(model, cfg, scene, ids, est, out_dir):
         "glance": figure_of_glance(scene, ids, est, steps),
         "model_size": figure_of_model_size(cfg, scene.bound),
     }
+
     drawn = {name: fig for name, fig in figures.items() if fig is not None}
     for name, fig in drawn.items():
         save_figure(fig, os.path.join(out_dir, "figures", f"{name}.png"), cfg.picture_dpi)
