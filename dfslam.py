@@ -45,7 +45,6 @@ from scipy.spatial.transform import Rotation
 from skimage import measure
 
 
-
 # %% [markdown]
 # # DF-SLAM, read beside the paper
 #
@@ -72,7 +71,6 @@ from skimage import measure
 # use `R` rays, `S` samples a ray, `C` feature channels, `P` points, `B` frames, `H, W` pixels.
 
 
-
 # %% [markdown]
 # ## The numbers: `Config`
 #
@@ -88,7 +86,6 @@ from skimage import measure
 # weighs differently "following ESLAM".
 
 
-
 # %%
 class Losses(NamedTuple):
     """The five terms of the total loss (Sec. 3.3), L_sdf split into two bands, or their
@@ -98,7 +95,6 @@ class Losses(NamedTuple):
     free_space: float  # L_fs
     sdf_centre: float  # L_sdf where |z - D| < centre_band tr
     sdf_tail: float  # L_sdf in the rest of the truncation region
-
 
 
 # %%
@@ -177,7 +173,6 @@ class Config:
     lookup_split: int = 8  # CPU lookup (trilinear_stacked): points in this many batches
 
 
-
 # %% [markdown]
 # ## Preliminaries: poses, rays and samples
 #
@@ -198,7 +193,6 @@ class Config:
 # length: then $z_i$ is a depth, the quantity the sensor measures, and $z_i - D(r)$ compares like
 # with like at every pixel. A unit-length $\mathbf{d}$ would make $z_i$ a distance along the ray,
 # longer than the depth away from the image centre.
-
 
 
 # %%
@@ -240,12 +234,10 @@ def pixel_rays(uv, K, c2w):
     return rays_o, rays_d
 
 
-
 # %% [markdown]
 # Where the $N$ samples lie follows the authors: 32 spread evenly over $[0, 1.2\,D]$ and 8 over
 # $D \pm 1.5\,tr$, around the *measured* depth $D$, each jittered within its interval. The
 # pixels are drawn uniformly among those with depth.
-
 
 
 # %%
@@ -298,7 +290,6 @@ def sample_z(depth, *, n_strat, n_surf, far, halfwidth, tr, gen):
     return lo + (hi - lo) * jitter
 
 
-
 # %% [markdown]
 # ## Sec. 3.1: dictionary factors
 #
@@ -318,7 +309,6 @@ def sample_z(depth, *, n_strat, n_surf, far, halfwidth, tr, gen):
 # code fixes a budget of parameters instead. The coefficient grid takes about $32^3$ cells, spread
 # by the bound's aspect; the basis grids share the rest, keeping the linear rise. The basis starts
 # as distinct smooth cosine (DCT) atoms, the coefficients as a constant.
-
 
 
 # %%
@@ -357,7 +347,6 @@ def dct_atoms(channels, reso):
     return torch.stack(volumes)[None]  # (1, C, R, R, R)
 
 
-
 # %% [markdown]
 # ### Tiling: what keeps the model's size fixed
 #
@@ -374,7 +363,6 @@ def dct_atoms(channels, reso):
 # larger bound makes the tiles repeat more often and the coefficient cells larger, and adds no
 # parameter. The finest geometry level has about $M / 384$ metres a cell, $M$ the bound's largest
 # extent ($M / 768$ for appearance).
-
 
 
 # %%
@@ -433,7 +421,6 @@ class FactorGrids(nn.Module):
         return self.basis_features(x) * self.coeff_features(x)
 
 
-
 # %% [markdown]
 # ### The decoders: the TSDF, Eq. (1), and colour
 #
@@ -447,7 +434,6 @@ class FactorGrids(nn.Module):
 # $\beta = 10$ only makes sense on that scale, and Eq. (9)-(10) then compare $s$ with 1 and
 # $s\,tr$ with a distance in metres. The colour decoder $\mathrm{MLP}_a$ (18 $\to$ 128 $\to$ 3,
 # GELU, sigmoid) is used by Eq. (6).
-
 
 
 # %%
@@ -509,7 +495,6 @@ class SceneModel(nn.Module):
         return sdf, self.app(x)
 
 
-
 # %% [markdown]
 # ### From the TSDF to weights and depth, Eq. (2)-(4)
 #
@@ -531,7 +516,6 @@ class SceneModel(nn.Module):
 # opacities, so they are never negative and sum to at most 1. With $\beta = 10$ the opacity is
 # almost 1 once $s < 0$ and almost 0 for $s > 0.5$: the weight gathers where $s$ crosses zero, and
 # Eq. (4) turns that into a depth. The product runs over samples sorted by depth.
-
 
 
 # %%
@@ -559,7 +543,6 @@ def render_depth(weights, z_vals):
     return (weights * z_vals).sum(-1)  # Eq. (4)
 
 
-
 # %% [markdown]
 # ## Sec. 3.2: feature integration rendering, Eq. (5)-(6)
 #
@@ -578,7 +561,6 @@ def render_depth(weights, z_vals):
 # feature decodes as well (`--volume-rendering true` runs the other). As in the authors' code, the
 # colour loss does not reach the weights ($w$ is detached in Eq. (5)), so colour cannot bend the
 # geometry.
-
 
 
 # %%
@@ -632,7 +614,6 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
     return rgb, depth, sdf, z_vals
 
 
-
 # %% [markdown]
 # ## Sec. 3.3: the losses, Eq. (7)-(10)
 #
@@ -669,7 +650,6 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
 # $s\,tr + z_i - D(r)$ in metres. Samples more than $tr$ behind the measured surface get no SDF
 # loss: one depth reading says nothing of what lies behind it. Each SDF term is a mean over a
 # ray's samples, then over the rays, as the paper writes it.
-
 
 
 # %%
@@ -714,7 +694,6 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
     return Losses(colour, depth, free_space, sdf_centre, sdf_tail)
 
 
-
 # %% [markdown]
 # ### The total loss, Eq. (11), and the rays it sees
 #
@@ -728,7 +707,6 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
 # whose measured surface point lies outside the bound, are skipped by every term. While tracking,
 # a ray whose depth error exceeds 10 times the median skips the depth and SDF terms (the authors'
 # rule against occlusions and holes in the map); mapping keeps every ray.
-
 
 
 # %%
@@ -761,7 +739,6 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier)
     return total_loss(terms, weights), terms
 
 
-
 # %% [markdown]
 # ### Tracking: constant velocity, Eq. (12)
 #
@@ -778,7 +755,6 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier)
 #
 # Until two poses exist there is no velocity: frame 1 starts from frame 0's pose, and frames 1-3
 # take 5 times the iterations (ours; `--warmup-frames 0` is the paper).
-
 
 
 # %%
@@ -804,13 +780,11 @@ def track_iters(cfg, n):
     return cfg.track_iters
 
 
-
 # %% [markdown]
 # Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. Each iteration draws
 # $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with the tracking
 # weights, and takes an Adam step on the twist. The pose kept is the one with the lowest loss
 # seen, not the last, as in the authors' code.
-
 
 
 # %%
@@ -877,7 +851,6 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
     return orthonormalize(best_T), best_loss.item()
 
 
-
 # %% [markdown]
 # ### Mapping: keyframes and the window
 #
@@ -890,7 +863,6 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
 # which after the camera comes back may be old. The latest keyframes would re-fit what was just
 # fitted. Co-visibility is measured as the authors do: points along 50 of the current frame's rays,
 # over $[0.8\,D, D + 0.5$ m$]$, and for each keyframe the share of them inside its image.
-
 
 
 # %%
@@ -917,7 +889,6 @@ def make_keyframe(colour, depth, c2w, depth_scale):
     bits = torch.where(units > 32767, units - 65536, units).to(torch.int16)
     valid_frac = (depth > 0).float().mean().item()
     return Keyframe(colour8, bits, c2w, depth_scale, valid_frac)
-
 
 
 # %%
@@ -959,7 +930,6 @@ def select_window(overlap, size):
     return sorted(seeing.tolist()) + [len(overlap) - 1]
 
 
-
 # %% [markdown]
 # ### Mapping: one window, optimised jointly
 #
@@ -969,7 +939,6 @@ def select_window(overlap, size):
 # more than four keyframes exist, every window pose but the oldest moves with the map (joint
 # refinement); the refined poses are written back into the keyframes, where later windows start
 # from them.
-
 
 
 # %%
@@ -1019,7 +988,6 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     return orthonormalize(T).detach(), loss.item()
 
 
-
 # %%
 def choose_window(cfg, K, keyframes, frame, gen):
     """How much of the current frame (a Keyframe) each earlier Keyframe sees (B,), and the
@@ -1055,7 +1023,6 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
     return poses[-1], loss
 
 
-
 # %% [markdown]
 # ### The loop
 #
@@ -1063,7 +1030,6 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
 # `map_every`-th and the last over its window, and report a `Step` a frame. The authors run
 # tracking and mapping in two processes that strictly alternate; one loop is the same algorithm.
 # Timing, printing and files are `run`'s, further down.
-
 
 
 # %%
@@ -1102,7 +1068,6 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
         yield Step(T, track_loss, map_loss, t1 - t0, time.perf_counter() - t1)
 
 
-
 # %% [markdown]
 # ## Speed on a CPU: the stacked-slice lookup
 #
@@ -1110,7 +1075,6 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
 # grid's z-slices into one tall image and blending two bilinear lookups along z gives the same
 # values (a test), 2.9 times faster for tracking and 2.1 times for mapping at the paper's settings
 # on a 2-core CPU. `run` hands it to the model on a CPU; the method above uses `trilinear`.
-
 
 
 # %%
@@ -1163,7 +1127,6 @@ def cpu_lookup(split):
     return functools.partial(trilinear_stacked, split=split)
 
 
-
 # %% [markdown]
 # ## Data: the one scene layout
 #
@@ -1172,7 +1135,6 @@ def cpu_lookup(split):
 # `scene.json` with the camera, the bound and `Config` overrides. Other datasets are converted to
 # it once (`data/prepare_tum.py`, `data/prepare_scannet.py`), so their quirks stay out of the
 # method. Bad input raises `InputError`, which `main` prints as one line naming the file.
-
 
 
 # %%
@@ -1214,7 +1176,6 @@ class Scene(NamedTuple):
     gt_mesh: str = None
     crop: int = 0
     downscale: int = 1
-
 
 
 # %%
@@ -1261,7 +1222,6 @@ def read_meta(path):
     return meta
 
 
-
 # %%
 def load_scene(path):
     """results/frame*.{png,jpg} and depth*.png, optional traj.txt (a camera-to-world 4x4 a line),
@@ -1303,13 +1263,11 @@ def frame_ids(cfg, scene):
     return ids[:cfg.frames or None]
 
 
-
 # %% [markdown]
 # Reading and preparing a scene. Frames are read one at a time; crop and downscale change the
 # intrinsics with the images, and a downscaled depth pixel is its block's middle reading, or none
 # where the block has a hole. Without a given bound, the map's box comes from frame 0's depth
 # plus a margin.
-
 
 
 # %%
@@ -1344,7 +1302,6 @@ def read_frame(scene, i):
     depth = np.where(d.min(-1) > 0, middle, 0)  # a block with a hole has no depth
     colour = pixel_blocks(colour, e, s, H, W).mean((2, 3))
     return torch.from_numpy(colour), torch.from_numpy(depth)
-
 
 
 # %%
@@ -1398,14 +1355,12 @@ def prepare_scene(scene, cfg, log=print):
     return scene
 
 
-
 # %% [markdown]
 # ## The trajectory: ATE, TUM files and the per-frame log
 #
 # The ATE RMSE aligns the estimated camera centres to the ground truth by a rotation and a
 # translation (Horn's method, no scale, as `evo_ape -a`), then takes the root of the mean squared
 # distance. Trajectories are written in TUM's format, scalar-last quaternions.
-
 
 
 # %%
@@ -1445,7 +1400,6 @@ def tum_line(stamp, c2w):
     return f"{stamp} " + " ".join(f"{x:.9f}" for x in numbers)
 
 
-
 # %%
 def step_line(n, step, dist_cm):
     """One line of steps.txt: the frame, the tracking and mapping losses and ms, |t - t_gt| in
@@ -1465,14 +1419,12 @@ def read_steps(path):
     return {name: table[:, k] for k, name in enumerate(names)}
 
 
-
 # %% [markdown]
 # ## Reconstruction: mesh, culling, re-rendered views
 #
 # After the loop: marching cubes of $s$ at `mesh_voxel`, coloured by the colour decoder, with the
 # faces no input frame saw removed (the authors' culling); every `eval_every`-th input view
 # re-rendered at its estimated pose for depth L1 and PSNR, a few drawn; the trajectory from above.
-
 
 
 # %%
@@ -1530,7 +1482,6 @@ def cull_unseen(verts, faces, views, K, tr):
 
     used, remap = np.unique(faces[seen[faces].any(1)], return_inverse=True)
     return used, remap.reshape(-1, 3)
-
 
 
 # %%
@@ -1606,7 +1557,6 @@ def read_ply(path):
     return verts, f.astype(np.int64), colours
 
 
-
 # %%
 def render_image(model, cfg, K, c2w, depth, gen):
     """Render every pixel with measured depth of one view -> colour (H, W, 3), depth (H, W)."""
@@ -1640,7 +1590,6 @@ def show_image(fig, ax, image, title, **style):
     ax.set_axis_off()
     if image.ndim == 2:
         fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
-
 
 
 # %%
@@ -1706,7 +1655,6 @@ def draw_trajectory(est_t, gt_t, up):
     return fig
 
 
-
 # %%
 def input_views(scene, ids, poses):
     """(c2w (4, 4), depth (H, W) numpy) of each frame ids[n] at poses[n], read as needed."""
@@ -1751,8 +1699,8 @@ def rerender_views(model, cfg, scene, ids, est, out_dir):
 
 
 def reconstruct(cfg, scene, ids, model, est, out_dir):
-    """After the run: mesh.ply, depth L1 and PSNR of the re-rendered input views, pictures, the
-    trajectory picture (with ground truth) and map.pt. Returns the metrics."""
+    """After the run: mesh.ply, depth L1 and PSNR of the re-rendered input views, pictures and
+    the trajectory picture (with ground truth). Returns the metrics."""
     write_mesh(os.path.join(out_dir, "mesh.ply"), model, cfg, scene, ids, est)
     metrics = rerender_views(model, cfg, scene, ids, est, out_dir)
 
@@ -1762,15 +1710,7 @@ def reconstruct(cfg, scene, ids, model, est, out_dir):
             gt_t = scene.poses[ids][ok, :3, 3]
             fig = draw_trajectory(est[ok, :3, 3], gt_t, up_axis(est))
             save_figure(fig, os.path.join(out_dir, "trajectory.png"), cfg.picture_dpi)
-
-    saved = {
-        "state": model.state_dict(),
-        "poses": torch.as_tensor(est),
-        "config": json.dumps(dataclasses.asdict(cfg)),
-    }  # plain tensors and a string: loads with weights_only=True
-    torch.save(saved, os.path.join(out_dir, "map.pt"))
     return metrics
-
 
 
 # %% [markdown]
@@ -1847,12 +1787,10 @@ def mesh_section(verts, faces, axis, height):
     return np.take_along_axis(points, two[..., None], 1)  # (M, 2, 3)
 
 
-
 # %% [markdown]
 # On the slice: the coarsest and the finest basis level's channel (their tiles dashed), the
 # coefficient channel, their product $f$, and $s$ with its zero level beside the ground truth's
 # cross-section.
-
 
 
 # %%
@@ -1920,7 +1858,6 @@ def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
         sdf=image(sdf),
         section=section,
     )
-
 
 
 # %%
@@ -2012,14 +1949,12 @@ def figure_of_grids(model, cfg, scene, ids, est):
     return draw_factor_slice(factor_slice(model, axis, height, gt_mesh))
 
 
-
 # %% [markdown]
 # ### One ray through Eq. (2)-(4) and the losses' bands
 #
 # The ray through the valid pixel nearest the image centre, sampled as training samples it: $s$ at
 # each sample, coloured by the loss term that sees it, over the opacity, the transmittance and the
 # weights; $\sum_i w_i z_i$ is drawn where Eq. (4) puts it, beside the measured $D$.
-
 
 
 # %%
@@ -2086,7 +2021,6 @@ def ray_profile(model, cfg, K, depth, c2w, pixel, gen):
         tr=cfg.tr,
         centre_band=cfg.centre_band,
     )
-
 
 
 # %%
@@ -2159,7 +2093,6 @@ def figure_of_ray(model, cfg, scene, ids, est, n):
     return draw_ray(ray, f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands")
 
 
-
 # %% [markdown]
 # ### Tracking one frame again (Eq. (11)-(12))
 #
@@ -2167,7 +2100,6 @@ def figure_of_ray(model, cfg, scene, ids, est, n):
 # (12)'s guess from the two previous estimates, and the previous pose. Each iteration's loss and
 # its pose's error against the ground truth (the rotation's is the angle of the relative rotation,
 # $\arccos((\mathrm{tr}\,R - 1)/2)$).
-
 
 
 # %%
@@ -2218,7 +2150,6 @@ def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
         kept=loss.argmin(1),  # the first lowest, as track's strict "<" keeps
         poses=poses,
     )
-
 
 
 # %%
@@ -2282,13 +2213,11 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
     return draw_tracking(trace, title, budget)
 
 
-
 # %% [markdown]
 # ### The mapping window (Sec. 3.3)
 #
 # The last keyframe's window: how much of it each earlier keyframe sees, which `select_window`
 # takes, and the cameras from above, an arrow along each optical axis.
-
 
 
 # %%
@@ -2323,7 +2252,6 @@ def window_choice(cfg, K, keyframes, frames, gen):
         centres=poses[:, :3, 3],
         forward=poses[:, :3, 2],
     )
-
 
 
 # %%
@@ -2411,13 +2339,11 @@ def figure_of_window(cfg, scene, ids, est, steps):
     return draw_window(w, up_axis(est), cfg.map_window)
 
 
-
 # %% [markdown]
 # ### The run at a glance
 #
 # From `steps.txt`: each frame's camera error as printed and after the ATE's alignment, the
 # tracking loss and the mapping loss. Where a long run goes wrong shows here.
-
 
 
 # %%
@@ -2465,13 +2391,11 @@ def figure_of_glance(scene, ids, est, steps):
     return draw_glance(steps, errors)
 
 
-
 # %% [markdown]
 # ### Model size against scene size (Fig. 7)
 #
 # `SceneModel`'s parameters on cubes of 1 to 40 m stay the same, since the basis is tiled; a dense
 # grid of as many channels, with cells as fine as the geometry's finest, grows with the volume.
-
 
 
 # %%
@@ -2511,11 +2435,9 @@ def figure_of_model_size(cfg, bound):
     return draw_model_sizes(*model_sizes(cfg, cell), 100 * cell)
 
 
-
 # %% [markdown]
 # All six, for a finished run: the ray and the tracked frame are the frame nearest the middle of
 # the run that has depth.
-
 
 
 # %%
@@ -2555,14 +2477,12 @@ def write_figures(model, cfg, scene, ids, est, out_dir):
     return list(drawn)
 
 
-
 # %% [markdown]
 # ## Running a scene
 #
 # `run` is the loop with what a user needs around it: the device, the model, a line printed a
 # frame, and `traj_est.txt` and `steps.txt` written frame by frame, so an interrupted run keeps
 # what it did.
-
 
 
 # %%
@@ -2588,13 +2508,22 @@ def show_loss(loss, none="-"):
     return f"{loss:.5f}"
 
 
-def frame_line(n, n_frames, step, dist_cm):
-    """The line printed for frame n (0-based)."""
+def clock(seconds):
+    """A duration as h:mm:ss, or m:ss under an hour."""
+    minutes, s = divmod(round(seconds), 60)
+    hours, m = divmod(minutes, 60)
+    if hours:
+        return f"{hours}:{m:02d}:{s:02d}"
+    return f"{m}:{s:02d}"
+
+
+def frame_line(n, n_frames, step, dist_cm, left_s):
+    """The line printed for frame n (0-based), with the time the run has left (s)."""
     untracked = "no depth" if n else "-"  # frame 0 is not tracked: it is the origin
     track = show_loss(step.track_loss, untracked)
     return (f"frame {n + 1:4d}/{n_frames}  track {track:>8} ({1e3 * step.track_s:4.0f} ms)"
             f"  map {show_loss(step.map_loss):>7} ({1e3 * step.map_s:5.0f} ms)"
-            f"  |t - t_gt| {dist_cm:5.2f} cm")
+            f"  |t - t_gt| {dist_cm:5.2f} cm  {clock(left_s):>7} left")
 
 
 def write_traj_gt(path, scene, ids):
@@ -2631,7 +2560,6 @@ def speed_metrics(cfg, steps, wall):
         "track_ms_per_iter": 1e3 * track_s / max(track_n, 1),
         "map_ms_per_iter": 1e3 * map_s / max(map_n, 1),
     }
-
 
 
 # %%
@@ -2674,7 +2602,10 @@ def run(cfg, scene, out_dir, log=print):
             lines.write(step_line(n, step, dist) + "\n")
             traj.flush()  # an interrupted run keeps what it did
             lines.flush()
-            log(frame_line(n, len(ids), step, dist))
+
+            # The time left, at the mean pace so far (frame 0's long first mapping included).
+            pace = (time.perf_counter() - start) / (n + 1)
+            log(frame_line(n, len(ids), step, dist, pace * (len(ids) - n - 1)))
 
     est = np.stack(est)
     metrics = {"n_frames": len(ids), "n_params": n_params, "n_params_2e20": n_params / 2 ** 20}
@@ -2683,7 +2614,6 @@ def run(cfg, scene, out_dir, log=print):
         ok = write_traj_gt(os.path.join(out_dir, "traj_gt.txt"), scene, ids)
         metrics.update(ate(est[ok, :3, 3], gt[ok, :3, 3]))
     return metrics, model, est
-
 
 
 # %% [markdown]
@@ -2695,21 +2625,27 @@ def run(cfg, scene, out_dir, log=print):
 # program, not when a notebook kernel runs the cells.
 
 
-
 # %%
 def field_notes():
-    """Each Config field's comment, for its flag's help; {} where the source is not at hand
-    (a cell pasted into a notebook, or a class made by exec)."""
+    """Each Config field's comment and section (the `# -- section (sources)` line above it), for
+    its flag's help -> two dicts by field name; {} where the source is not at hand (a cell
+    pasted into a notebook, or a class made by exec)."""
     try:
         source = inspect.getsource(Config)
     except (OSError, TypeError):
-        return {}
+        return {}, {}
     notes = {}
+    sections = {}
+    section = None
     for line in source.splitlines():
         line = line.strip()
-        if " = " in line and "# " in line:
-            notes[line.split(":")[0]] = line.split("# ", 1)[1]
-    return notes
+        if line.startswith("# -- "):
+            section = line[len("# -- "):]
+        elif " = " in line and "# " in line:
+            name = line.split(":")[0]
+            notes[name] = line.split("# ", 1)[1]
+            sections[name] = section
+    return notes, sections
 
 
 def parse_bool(text):
@@ -2729,14 +2665,22 @@ def flag_kwargs(default):
 
 
 def build_parser():
-    """--scene, --out, and one flag per Config field with its comment as help."""
-    ap = argparse.ArgumentParser(description="DF-SLAM, one file: track and map an RGB-D scene.")
+    """--scene, --out, and one flag per Config field with its comment as help, in a group for
+    each of Config's sections."""
+    ap = argparse.ArgumentParser(
+        description="DF-SLAM, one file: track and map an RGB-D scene.",
+        usage="%(prog)s --scene DIR [--out DIR] [the flags below, each a Config field]",
+    )
     ap.add_argument("--scene", required=True, help="scene folder (results/, scene.json, ...)")
     ap.add_argument("--out", help="output folder (default out/<scene name>)")
 
-    notes = field_notes()
+    notes, sections = field_notes()
+    groups = {}
     for f in dataclasses.fields(Config):
-        ap.add_argument(
+        title = sections.get(f.name) or "settings"
+        if title not in groups:
+            groups[title] = ap.add_argument_group(title)
+        groups[title].add_argument(
             "--" + f.name.replace("_", "-"),
             dest=f.name,
             default=argparse.SUPPRESS,
@@ -2744,7 +2688,6 @@ def build_parser():
             **flag_kwargs(f.default),
         )
     return ap
-
 
 
 # %%
@@ -2775,6 +2718,17 @@ def as_config(values, source="config"):
     return cfg
 
 
+def save_map(path, model, cfg, est):
+    """map.pt: the map and decoders (state_dict), the poses est (N, 4, 4) and the run's Config,
+    as plain tensors and a string, so torch.load(path, weights_only=True) reads it."""
+    saved = {
+        "state": model.state_dict(),
+        "poses": torch.as_tensor(est),
+        "config": json.dumps(dataclasses.asdict(cfg)),
+    }
+    torch.save(saved, path)
+
+
 def load_map(path):
     """Rebuild (model, cfg, poses (N, 4, 4)) from a run's map.pt, on the CPU, ready to render."""
     saved = torch.load(path, map_location="cpu", weights_only=True)
@@ -2782,7 +2736,6 @@ def load_map(path):
     model = SceneModel(cfg, saved["state"]["geo.bound"].numpy())
     model.load_state_dict(saved["state"])
     return model, cfg, saved["poses"].numpy()
-
 
 
 # %%
@@ -2821,6 +2774,7 @@ def main(argv=None):
         m, model, est = run(cfg, scene, out)
         m["scene"] = os.path.abspath(scene_dir)  # for data/evaluate.py
         write_json(os.path.join(out, "metrics.json"), m)  # kept if what follows fails
+        save_map(os.path.join(out, "map.pt"), model, cfg, est)  # so is the map
 
         views = len(range(0, len(est), cfg.eval_every))
         print(f"reconstruction: the mesh at {cfg.mesh_voxel} m, {views} views re-rendered")
@@ -2836,7 +2790,6 @@ def main(argv=None):
     print(f"figures: {', '.join(drawn)} in {out}/figures/")
     print(summary(m, scene.name, out))
     return 0
-
 
 
 # %%

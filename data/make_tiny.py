@@ -39,6 +39,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 TOP = os.path.dirname(HERE)
 sys.path.insert(0, TOP)  # dfslam.py
 from dfslam import write_ply  # noqa: E402  (dfslam.py sits one folder up)
+from scene_layout import progress  # noqa: E402  (beside this file)
 
 ROOM_MIN = np.array([-1.6, -1.3, 0.0])  # world frame: metres, z up
 ROOM_MAX = np.array([1.6, 1.3, 2.4])
@@ -479,7 +480,7 @@ def write_frames(out, poses, K, H, W, obj, tables, ss):
         depth16 = np.round(depth * DEPTH_SCALE).astype(np.uint16)
         iio.imwrite(os.path.join(results, f"frame{k:06d}.png"), colour8)
         iio.imwrite(os.path.join(results, f"depth{k:06d}.png"), depth16)
-        print(f"frame {k + 1}/{len(poses)}", end="\r", flush=True)
+        progress(k, len(poses), "rendered")
 
 
 def main(argv=None):

@@ -56,9 +56,17 @@ def write_frame(dst, k, colour_file, depth_file, colour=None):
         raise BadInput(f"{e.filename}: {e.strerror}") from None
 
 
-def progress(k, n):
-    """The progress line: frame k (0-based) of n written."""
-    print(f"\rconverted frame {k + 1} of {n}", end="", flush=True)
+def progress(k, n, what="converted", out=None):
+    """Frame k (0-based) of n done: on a terminal one line rewritten in place, frame by frame;
+    into a file or a pipe (a log, CI) a line at each tenth of the work and at the end."""
+    out = out or sys.stdout
+    if out.isatty():
+        end = "\n" if k + 1 == n else ""  # the last one ends the line
+        print(f"\r{what} frame {k + 1} of {n}", end=end, flush=True, file=out)
+        return
+    tenth = 10 * (k + 1) // n > 10 * k // n
+    if tenth or k + 1 == n:
+        print(f"{what} frame {k + 1} of {n} ({100 * (k + 1) // n} %)", flush=True, file=out)
 
 
 def write_scene(dst, camera, config, stamps, poses=None, bound=None):
@@ -70,4 +78,4 @@ def write_scene(dst, camera, config, stamps, poses=None, bound=None):
     meta = {**camera, **({} if bound is None else {"bound": bound}), "config": config}
     with open(os.path.join(dst, "scene.json"), "w") as f:
         json.dump(meta, f, indent=1)
-    print(f"\rwrote {len(stamps)} frames to {dst}")
+    print(f"wrote {len(stamps)} frames to {dst}")
