@@ -141,7 +141,7 @@ class Config:
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
     map_iters: int = 15  # paper (Replica)
     map_iters_first: int = 1000  # authors: first frame, pose fixed, map only
-    map_window: int = 20  # |W|: |W|-2 co-visible keyframes + last keyframe + current frame
+    map_window: int = 20  # authors' |W|; paper: |W|-2 co-visible keyframes + last + current
     map_lr_grid: float = 0.02  # authors: all factor grids
     map_lr_mlp: float = 0.001  # authors: both decoders
     map_lr_trans: float = 0.001  # authors: joint pose refinement, translation (m)
@@ -2030,7 +2030,7 @@ def shade_bands(ax, r):
     band = r.centre_band * r.tr
     ax.axvspan(r.depth_m - band, r.depth_m + band, color="tab:red", alpha=0.2)
     ax.axvline(r.depth_m, color="black", ls="--", lw=1, label="D, measured")
-    ax.axvline(r.depth, color="tab:green", lw=1, label="sum w z, Eq. (4)")
+    ax.axvline(r.depth, color="tab:green", lw=1, label=r"$\sum_i w_i z_i$, Eq. (4)")
 
 
 def draw_ray(r, title):

@@ -5,9 +5,11 @@ properties the paper states, and end-to-end runs on data/tiny. The sections foll
     python -m pytest -q                  # everything
     python -m pytest -q -k "not slow"    # without the tests that run SLAM (names with 'slow')
 """
+import argparse
 import dataclasses
 import importlib.util
 import inspect
+import io
 import json
 import math
 import os
@@ -226,6 +228,69 @@ def test_loss_weights_are_the_authors_and_each_phase_uses_its_own(tiny_model, sp
     kf = dfslam.make_keyframe(colour, depth, T, 6553.5)
     dfslam.map_window(model, cfg, scene.K, [kf], g, iters=1, n_fixed=1)
     assert [c["weights"] for c in calls] == [cfg.track_weights, cfg.map_weights]
+
+
+# Config's defaults and where each comes from: the paper (DF-SLAM.tex, Sec. 4 "Experimental
+# Details"), or the authors' released code (their replica.yaml and DF_SLAM.yaml) where it is silent.
+DEFAULTS = [
+    ("basis_dims", (4, 4, 4, 2, 2, 2), "paper"),  # "[4, 4, 4, 2, 2, 2]"
+    ("coeff_reso", 32, "paper"),  # "a resolution of 32"
+    ("geo_hidden", 64, "paper"),  # "64 channels in the hidden layer"
+    ("color_hidden", 128, "paper"),  # "a two-layer MLP with 128 channels"
+    ("tr", 0.06, "paper"),  # "truncation distance tr to 6 cm"
+    ("beta", 10.0, "paper"),  # "beta to 10"
+    ("track_pixels", 2000, "paper"),  # "R_t = 2000 pixels for tracking"
+    ("map_pixels", 4000, "paper"),  # "R_m = 4000 pixels"
+    ("map_every", 4, "paper"),  # "from every 4th frame"
+    ("track_iters", 8, "paper"),  # Replica: "8 iterations for tracking"
+    ("map_iters", 15, "paper"),  # Replica: "15 iterations for mapping"
+    ("param_budget", 5_313_942, "authors"),
+    ("scene_reso_g", 384, "authors"),
+    ("scene_reso_a", 768, "authors"),
+    ("coeff_init_g", 0.05, "authors"),
+    ("coeff_init_a", 1.0, "authors"),
+    ("n_strat", 32, "authors"),
+    ("n_surf", 8, "authors"),
+    ("strat_far", 1.2, "authors"),
+    ("surf_halfwidth", 1.5, "authors"),
+    ("detach_color_weights", True, "authors"),
+    ("track_weights", (5.0, 0.1, 10.0, 5000.0, 50.0), "authors"),
+    ("map_weights", (5.0, 0.1, 5.0, 2000.0, 10.0), "authors"),
+    ("centre_band", 0.4, "authors"),
+    ("track_edge", 75, "authors"),
+    ("track_lr_trans", 0.002, "authors"),
+    ("track_betas", (0.5, 0.999), "authors"),
+    ("track_outlier", 10.0, "authors"),
+    ("map_iters_first", 1000, "authors"),
+    ("map_window", 20, "authors"),  # their mapping_window_size; the paper names |W| only
+    ("map_lr_grid", 0.02, "authors"),
+    ("map_lr_mlp", 0.001, "authors"),
+    ("map_lr_trans", 0.001, "authors"),
+    ("map_betas", (0.9, 0.99), "authors"),
+    ("joint_after", 4, "authors"),  # poses refined from the 6th keyframe on
+    ("covis_pixels", 50, "authors"),
+    ("covis_margin", 20, "authors"),
+    ("mesh_voxel", 0.01, "authors"),
+    ("mesh_samples", 200_000, "NICE-SLAM"),
+    ("comp_threshold", 0.05, "NICE-SLAM"),
+]
+
+
+@pytest.mark.parametrize("name,value,source", DEFAULTS, ids=[row[0] for row in DEFAULTS])
+def test_config_defaults_are_the_numbers_the_paper_and_the_authors_give(name, value, source):
+    """Each default against its source, and the field's comment names that source."""
+    cfg = dfslam.Config()
+    assert getattr(cfg, name) == value
+    notes, _ = dfslam.field_notes()
+    assert source in notes[name], notes[name]
+
+
+def test_the_rotation_rates_are_the_authors_quaternion_rates_in_radians():
+    """The authors' lr_R 0.001 moves a unit quaternion; a rotation by phi changes its
+    components by about phi / 2, so the same step in phi is 0.002 rad."""
+    cfg = dfslam.Config()
+    assert cfg.track_lr_rot == 2 * 0.001
+    assert cfg.map_lr_rot == 2 * 0.001
 
 
 # ---- Preliminaries: poses and rays -----------------------------------------------------------
@@ -519,6 +584,22 @@ def test_single_level_basis_keeps_the_parameter_budget():
     assert abs(cell(single) / cell(full) - 1) < 0.05
 
 
+def test_the_colour_decoder_is_linear_gelu_linear_sigmoid_by_hand():
+    """MLP_a of Eq. (6): 18 -> 128 with a bias, the exact GELU x Phi(x), 128 -> 3 without a
+    bias, a sigmoid; written out from its own weights."""
+    cfg = small_cfg()
+    model = dfslam.SceneModel(cfg, [[0, 1]] * 3)
+    first, _, last, _ = model.color_decoder
+    assert (first.in_features, first.out_features, last.out_features) == (18, 128, 3)
+    assert last.bias is None
+    f = torch.randn(50, 18, generator=torch.Generator().manual_seed(0))
+    hidden = f @ first.weight.T + first.bias
+    gelu = hidden * 0.5 * (1 + torch.erf(hidden / math.sqrt(2)))  # exact, not tanh's
+    expected = torch.sigmoid(gelu @ last.weight.T)
+    with torch.no_grad():
+        torch.testing.assert_close(model.color_decoder(f), expected, atol=1e-7, rtol=1e-6)
+
+
 # ---- Sec. 3.1: weights and depth, Eq. (2)-(4) ------------------------------------------------
 def test_weights_match_per_sample_loop():
     g = torch.Generator().manual_seed(3)
@@ -809,6 +890,27 @@ def test_tracking_skips_rays_whose_depth_error_is_an_outlier(spy):
     assert math.isclose(kept.depth.item(), (39 * 0.01 ** 2 + 1) / 40, rel_tol=1e-4)
     assert math.isclose(masked.colour.item(), 0.25, rel_tol=1e-6)
     assert masked.colour == kept.colour
+
+
+def test_an_outlier_is_more_than_10_medians_off_on_either_side_of_the_measured_depth(spy):
+    """Errors of 1 cm on most rays: a ray rendered 1 m *beyond* its measured depth is an
+    outlier as much as one 1 m in front; 9.9 cm off (9.9 medians) stays, 10.1 cm goes."""
+    n = 40
+    cfg = small_cfg()
+    error = torch.full((n,), 0.01)  # measured - rendered
+    error[0] = -1.0  # rendered 1 m beyond the measured surface
+    error[1] = 0.099
+    error[2] = 0.101
+    spy("render_pixels", fake_render(error))
+    model = dfslam.SceneModel(cfg, [[-3, 3], [-3, 3], [-1, 5]])
+    uv = torch.full((n, 2), 30)
+    depth = torch.full((n,), 2.0)
+    c2w = torch.eye(4).expand(n, 4, 4)
+    rgb = torch.full((n, 3), 0.5)
+    _, terms = dfslam.frame_loss(model, cfg, K_SMALL, uv, c2w, rgb, depth, None,
+                                 weights=cfg.track_weights, outlier=10.0)
+    kept = (37 * 0.01 ** 2 + 0.099 ** 2) / 38  # rays 0 and 2 left out
+    assert math.isclose(terms.depth.item(), kept, rel_tol=1e-4)
 
 
 # ---- Sec. 3.3: tracking ----------------------------------------------------------------------
@@ -1138,6 +1240,75 @@ def test_map_window_returns_poses_on_se3_and_frame_0_keeps_its_pose(tiny_model):
     torch.testing.assert_close(pose, T, atol=1e-6, rtol=0)  # mapped, never moved
 
 
+class RecordedAdam(torch.optim.Adam):
+    """torch's Adam, remembering the groups and betas each instance was made with."""
+    made = []
+
+    def __init__(self, groups, **kwargs):
+        super().__init__(groups, **kwargs)
+        RecordedAdam.made.append((self.param_groups, kwargs))
+
+
+def test_mapping_adam_has_its_own_betas_and_a_rate_for_grids_decoders_and_each_pose_half(
+        tiny_model, monkeypatch):
+    scene, _, _ = tiny_model
+    cfg = dataclasses.replace(small_cfg(), map_lr_grid=0.011, map_lr_mlp=0.0022,
+                              map_lr_trans=0.0033, map_lr_rot=0.0044, map_pixels=64)
+    model = dfslam.SceneModel(cfg, scene.bound)
+    frames = []
+    for i in (0, 4):
+        colour, depth, T = tiny_frame(scene, i)
+        frames.append(dfslam.make_keyframe(colour, depth, T, scene.depth_scale))
+    RecordedAdam.made.clear()
+    monkeypatch.setattr(torch.optim, "Adam", RecordedAdam)
+    dfslam.map_window(model, cfg, scene.K, frames, torch.Generator().manual_seed(0), iters=1,
+                      n_fixed=1)
+    groups, kwargs = RecordedAdam.made[0]
+    assert kwargs["betas"] == cfg.map_betas == (0.9, 0.99)
+    grids = {id(p) for p in [*model.geo.parameters(), *model.app.parameters()]}
+    decoders = {id(p) for p in [*model.geo_decoder.parameters(),
+                                *model.color_decoder.parameters()]}
+    rates = {}
+    for group in groups:
+        ids = {id(p) for p in group["params"]}
+        if ids == grids:
+            rates["grids"] = group["lr"]
+        elif ids == decoders:
+            rates["decoders"] = group["lr"]
+        else:
+            assert len(group["params"]) == 1 and group["params"][0].shape == (2, 3)
+            rates.setdefault("poses", []).append(group["lr"])
+    assert rates == {"grids": 0.011, "decoders": 0.0022, "poses": [0.0033, 0.0044]}
+
+
+def test_mapping_rejects_no_ray_as_an_outlier(tiny_model, spy):
+    scene, cfg, model = tiny_model
+    colour, depth, T = tiny_frame(scene, 0)
+    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
+    calls = spy("frame_loss")
+    dfslam.map_window(model, dataclasses.replace(cfg, map_pixels=64), scene.K, [kf, kf],
+                      torch.Generator().manual_seed(0), iters=2, n_fixed=2)
+    assert [call["outlier"] for call in calls] == [float("inf")] * 2
+
+
+def test_every_window_frame_draws_its_share_of_rays_with_depth_however_sparse_its_depth(
+        tiny_model, spy):
+    """One keyframe with depth on 2 % of its pixels beside one with depth everywhere: the
+    candidates are sized for the sparser, so both draw all their rays on measured depth."""
+    scene, cfg, model = tiny_model
+    colour, depth, T = tiny_frame(scene, 0)
+    sparse = torch.zeros_like(depth)
+    sparse[30:33, 40:86] = depth[30:33, 40:86]  # 138 of 6912 pixels
+    frames = [dfslam.make_keyframe(colour, d, T, scene.depth_scale) for d in (depth, sparse)]
+    assert frames[1].valid_frac < 0.021
+    calls = spy("frame_loss")
+    dfslam.map_window(model, dataclasses.replace(cfg, map_pixels=400), scene.K, frames,
+                      torch.Generator().manual_seed(0), iters=3, n_fixed=2)
+    for call in calls:
+        per_frame = call["depth_m"].view(2, 200)
+        assert (per_frame > 0).all()
+
+
 # ---- The SLAM loop (paper Sec. 3.3) ----------------------------------------------------------
 def fake_slam(spy, n, truth=None, **changes):
     """dfslam.slam over n blank frames, tracking replaced by 'return the true pose' (or the
@@ -1227,6 +1398,33 @@ def test_a_frame_without_depth_is_not_mapped_and_the_loop_goes_on(spy):
     assert len(mapped) == 1  # frame 4 (the last) has no depth
     assert steps[4].track_loss is None
     assert steps[4].map_loss is None
+
+
+def slam_at_T0(calls):
+    """slam standing in for the loop: every frame at T0 (recorded in calls), nothing tracked
+    or mapped."""
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
+        calls.append(T0)
+        for _ in frames:
+            yield dfslam.Step(T0, None, None, 0.0, 0.0)
+    return loop
+
+
+@pytest.mark.parametrize("poses", [True, False])
+def test_frame_0_takes_the_ground_truth_pose_where_there_is_one(spy, tmp_path, poses):
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "frames": 3, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    if not poses:
+        scene = scene._replace(poses=None)
+    starts = []
+    spy("slam", slam_at_T0(starts))
+    dfslam.run(cfg, scene, str(tmp_path), log=quiet)
+    expected = np.eye(4)
+    if poses:
+        expected = scene.poses[0]
+        assert not np.allclose(expected, np.eye(4))  # data/tiny's first camera is not at 0
+    np.testing.assert_allclose(starts[0].numpy(), expected, atol=1e-7)
 
 
 # ---- Speed on a CPU: the stacked-slice lookup ------------------------------------------------
@@ -1578,6 +1776,13 @@ def test_tum_line_round_trips_with_a_scalar_last_quaternion():
     assert np.allclose(q, [0, 0, math.sqrt(0.5), math.sqrt(0.5)])  # qx qy qz qw
 
 
+def test_the_steps_log_keeps_six_significant_digits():
+    step = dfslam.Step(torch.eye(4), 0.123456789, 1.23456789e-5, 0.0123456789, 2.5)
+    line = dfslam.step_line(7, step, 12.3456789)
+    columns = np.array(line.split(), float)
+    assert columns.tolist() == [7, 0.123457, 12.3457, 1.23457e-05, 2500, 12.3457]
+
+
 # ---- Reconstruction: mesh, culling, re-rendered views, pictures ------------------------------
 TRIANGLE = np.array([  # a 10 cm triangle at the origin, in z = 0
     [0, 0, 0],
@@ -1702,6 +1907,52 @@ def test_ply_write_read_round_trip_and_other_binary_layouts(tmp_path):
         read_ply(tmp_path / "a.ply")
 
 
+def test_a_face_is_culled_only_when_no_vertex_of_its_was_seen():
+    depth = np.full((48, 64), 2.0)
+    seen = np.array([0.0, 0.0, 1.5])  # in front of the identity camera
+    behind = np.array([0.0, 0.0, -1.0])  # behind it
+    verts = np.stack([
+        seen, behind + [0.1, 0, 0], behind + [0, 0.1, 0],  # one vertex seen: kept whole
+        behind, behind + [0.2, 0, 0], behind + [0, 0.2, 0],  # none: dropped
+    ])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    used, kept = dfslam.cull_unseen(verts, faces, [(np.eye(4), depth)], K_SMALL, tr=0.06)
+    assert used.tolist() == [0, 1, 2]
+    assert kept.tolist() == [[0, 1, 2]]
+
+
+class Grey(torch.nn.Module):
+    """The colour decoder's stand-in: 0.5 for every vertex, 127.5 on 8 bits."""
+
+    def forward(self, f):
+        return torch.full_like(f, 0.5)
+
+
+def test_mesh_vertex_colours_are_rounded_to_8_bits_not_truncated():
+    sphere = Sphere([0.0, 0.0, 0.0], 0.3)
+    sphere.color_decoder = Grey()
+    bound = np.array([[-0.5, 0.5]] * 3)
+    _, _, rgb = dfslam.extract_mesh(sphere, bound, 0.1, 4096)
+    assert len(rgb) and (rgb == 128).all()
+
+
+def test_map_pt_keeps_the_runs_own_config_so_load_map_rebuilds_a_non_default_run(tmp_path):
+    cfg = dataclasses.replace(small_cfg(), geo_hidden=0, basis_dims=(6, 6, 6),
+                              basis_resos=(16, 24, 32), freq_bands=(2.0, 4.0, 8.0),
+                              coeff_reso=8, shared_grids=True)
+    bound = [[-1.0, 1.0], [-0.5, 0.5], [0.0, 2.0]]
+    torch.manual_seed(0)
+    model = dfslam.SceneModel(cfg, bound)
+    est = np.tile(np.eye(4), (3, 1, 1))
+    dfslam.save_map(str(tmp_path / "map.pt"), model, cfg, est)
+    loaded, cfg2, poses = dfslam.load_map(str(tmp_path / "map.pt"))
+    assert cfg2 == cfg
+    assert np.array_equal(poses, est)
+    x = torch.rand(20, 3) * 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.sdf(x), model.sdf(x))
+
+
 def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
         tmp_path, spy):
     """rerender_views, its rendering faked: colour off by 0.1 everywhere (MSE 0.01 -> 20 dB),
@@ -1712,7 +1963,7 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
 
     def off(model, cfg, K, c2w, depth, gen):
         colour = torch.full((*depth.shape, 3), 0.5)
-        return colour, depth + 0.02
+        return colour, torch.where(depth > 0, depth + 0.02, 5.0)  # 5 m where nothing measured
 
     read_frame = dfslam.read_frame
 
@@ -1915,6 +2166,224 @@ def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
     assert list(columns["dist_cm"]) == [0, 0.5]
 
 
+def synthetic_ray():
+    """A RayProfile of 12 samples with every loss band, rendered 3 cm in front of D."""
+    z = np.array([1.0, 1.3, 1.6, 1.9, 1.95, 1.99, 2.0, 2.01, 2.05, 2.1, 2.2, 2.3])
+    free = z < 2.0 - 0.06
+    centre = np.abs(z - 2.0) < 0.4 * 0.06
+    tail = (np.abs(z - 2.0) <= 0.06) & ~free & ~centre
+    values = [np.linspace(0, 1, 12)] * 4  # sdf, alpha, trans, weights: not drawn by band
+    return dfslam.RayProfile(z, np.arange(12) % 3 == 0, *values, free, centre, tail, 2.0, 1.97,
+                             0.06, 0.4)
+
+
+def test_the_ray_figure_draws_sum_w_z_at_the_rendered_depth_and_d_at_the_measured():
+    r = synthetic_ray()
+    fig = dfslam.draw_ray(r, "a ray")
+    for ax in fig.axes:
+        lines = {line.get_label(): line for line in ax.lines}
+        rendered = [line for label, line in lines.items() if "Eq. (4)" in label]
+        assert len(rendered) == 1
+        assert np.allclose(rendered[0].get_xdata(), r.depth)
+        assert np.allclose(lines["D, measured"].get_xdata(), r.depth_m)
+
+
+def test_each_sample_of_the_ray_figure_is_coloured_by_the_term_that_sees_it():
+    """The legend names each term's colour; the samples drawn in that colour are exactly the
+    ones its mask holds, in both columns."""
+    from matplotlib.colors import to_rgba
+    r = synthetic_ray()
+    fig = dfslam.draw_ray(r, "a ray")
+    masks = {
+        "free space, Eq. (9)": r.free,
+        "SDF centre band, Eq. (10)": r.centre,
+        "SDF tail, Eq. (10)": r.tail,
+        "no SDF term": ~(r.free | r.centre | r.tail),
+    }
+    assert all(mask.any() for mask in masks.values())
+    for ax in fig.axes[:2]:  # the top row: s at each sample
+        legend = {line.get_label(): to_rgba(line.get_color()) for line in ax.lines}
+        markers = [line for line in ax.lines if line.get_marker() in ("o", "D")]
+        for label, mask in masks.items():
+            drawn = [line.get_xdata() for line in markers
+                     if to_rgba(line.get_color()) == legend[label] and len(line.get_xdata())]
+            assert sorted(np.concatenate(drawn)) == sorted(r.z[mask]), label
+
+
+def test_the_central_pixel_is_the_valid_one_nearest_the_image_centre():
+    depth = torch.zeros(30, 50)  # H 30, W 50: centre (u, v) = (24.5, 14.5)
+    for v, u in ((14, 10), (5, 24), (20, 30)):
+        depth[v, u] = 1.0
+    best = min(((u - 24.5) ** 2 + (v - 14.5) ** 2, (u, v))
+               for v, u in torch.nonzero(depth > 0).tolist())[1]
+    assert dfslam.central_pixel(depth) == best == (30, 20)
+
+
+def test_the_tracking_figure_starts_where_the_run_would(tiny_model, spy):
+    """Eq. (12) on the two previous estimates, in their order, and the previous estimate."""
+    scene, cfg, model = tiny_model
+    ids = list(range(10))
+    est = scene.poses[ids].copy()
+    est[4, :3, 3] += [0.02, -0.01, 0.03]  # motion that is not uniform
+    calls = spy("tracking_trace", lambda *args, **kwargs: None)
+    spy("draw_tracking", lambda *args: "drawn")
+    assert dfslam.figure_of_tracking(model, cfg, scene, ids, est, 5) == "drawn"
+    starts = calls[0]["starts"]
+    previous = torch.tensor(est[4], dtype=torch.float32)
+    before = torch.tensor(est[3], dtype=torch.float32)
+    guess, last = starts.values()
+    torch.testing.assert_close(guess, dfslam.const_velocity(previous, before))
+    torch.testing.assert_close(last, previous)
+    assert np.array_equal(calls[0]["gt"], scene.poses[5])
+
+
+def test_the_rotation_error_is_the_angle_of_the_relative_rotation():
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        a, b = Rotation.random(2, random_state=rng).as_matrix()
+        T = np.eye(4)
+        gt = np.eye(4)
+        T[:3, :3] = a
+        gt[:3, :3] = b
+        gt[:3, 3] = [0.03, 0, -0.04]
+        trans_cm, rot_deg = dfslam.pose_error(T, gt)
+        assert trans_cm == pytest.approx(5.0)
+        angle = np.degrees(Rotation.from_matrix(a.T @ b).magnitude())
+        assert rot_deg == pytest.approx(angle, abs=1e-6)
+
+
+def test_the_window_figure_reads_the_runs_mapped_frames(tiny_model, spy):
+    scene, cfg, _ = tiny_model
+    ids = list(range(0, 20, 2))  # frame numbers differ from positions
+    est = scene.poses[ids]
+    map_loss = np.full(len(ids), np.nan)
+    map_loss[[0, 2, 4, 7]] = 0.1
+    calls = spy("window_choice")
+    spy("draw_window", lambda *args: "drawn")
+    assert dfslam.figure_of_window(cfg, scene, ids, est, {"map_loss": map_loss}) == "drawn"
+    assert calls[0]["frames"] == [0, 4, 8, 14]
+    for kf, n in zip(calls[0]["keyframes"], (0, 2, 4, 7)):
+        assert np.allclose(kf.c2w.numpy(), est[n], atol=1e-6)
+
+
+def window_choice_of(chosen):
+    """A WindowChoice of five keyframes (frames 0-16) and frame 20; `chosen` indexes keyframes."""
+    rng = np.random.default_rng(0)
+    forward = rng.normal(size=(6, 3))
+    return dfslam.WindowChoice(
+        frames=np.array([0, 4, 8, 12, 16, 20]),
+        overlap=np.array([0.1, 0.5, 0.2, 0.6, 0.3]),
+        window=chosen,
+        centres=rng.normal(size=(6, 3)),
+        forward=forward / np.linalg.norm(forward, axis=1, keepdims=True),
+    )
+
+
+def test_the_window_figure_marks_the_keyframes_select_window_returns():
+    from matplotlib.colors import to_rgba
+    w = window_choice_of([1, 3, 4])  # indices into the keyframes, not frame numbers
+    bars = dfslam.draw_window(w, 2, 5).axes[0]
+    faces = [to_rgba(patch.get_facecolor()) for patch in bars.patches[:5]]
+    orange = to_rgba("tab:orange")
+    assert [face == orange for face in faces] == [False, True, False, True, True]
+
+
+def test_each_window_arrow_points_along_its_cameras_optical_axis(tiny_model):
+    scene, cfg, _ = tiny_model
+    keyframes = []
+    for i in (0, 8, 16):
+        colour, depth, T = tiny_frame(scene, i)
+        keyframes.append(dfslam.make_keyframe(colour, depth, T, scene.depth_scale))
+    w = dfslam.window_choice(cfg, scene.K, keyframes, [0, 8, 16],
+                             torch.Generator().manual_seed(0))
+    R = scene.poses[[0, 8, 16], :3, :3]
+    assert np.allclose(w.forward, R[:, :, 2], atol=1e-6)  # a column of R: the camera's z
+    assert not np.allclose(R[:, :, 2], R[:, 2, :], atol=0.1)  # which its row is not
+
+    top = dfslam.draw_window(w, 2, 5).axes[1]
+    drawn = []
+    for quiver in top.collections:
+        if hasattr(quiver, "U"):
+            drawn += [[*xy, u, v] for xy, u, v in zip(quiver.get_offsets(), quiver.U, quiver.V)]
+    expected = np.concatenate([w.centres[:, :2], w.forward[:, :2]], 1)
+    assert np.allclose(sorted(map(list, expected)), sorted(drawn), atol=1e-6)
+
+
+def test_the_glance_figures_aligned_curve_is_each_frames_error_after_the_ates_alignment():
+    scene = dfslam.load_scene(TINY)
+    ids = list(range(20))
+    gt = scene.poses[ids]
+    turn = Rotation.from_euler("z", 20, degrees=True).as_matrix()
+    est = gt.copy()
+    est[:, :3, 3] = gt[:, :3, 3] @ turn.T + [0.5, 0, 0]  # a rigid motion away
+    est[:, :3, 3] += np.random.default_rng(0).normal(0, 0.01, (20, 3))  # and 1 cm of noise
+    steps = {
+        "frame": np.arange(20.0),
+        "dist_cm": np.zeros(20),
+        "track_loss": np.ones(20),
+        "map_loss": np.ones(20),
+    }
+    fig = dfslam.figure_of_glance(scene, ids, est, steps)
+    aligned = fig.axes[0].lines[1]
+    expected = dfslam.aligned_errors(est[:, :3, 3], gt[:, :3, 3])
+    assert np.allclose(aligned.get_ydata(), expected)
+    ate = dfslam.ate(est[:, :3, 3], gt[:, :3, 3])["ate_rmse_cm"]
+    assert 0.5 < ate < 3
+    assert f"ATE RMSE {ate:.2f} cm" in aligned.get_label()
+
+
+def test_the_model_size_figures_dense_grid_has_the_geometrys_finest_cells(spy):
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config(scene.config)
+    calls = spy("model_sizes", lambda cfg, cell: (np.ones(2), np.ones(2), np.ones(2)))
+    spy("draw_model_sizes", lambda *args: "drawn")
+    dfslam.figure_of_model_size(cfg, scene.bound)
+    finest = dfslam.SceneModel(cfg, scene.bound).geo
+    reso = finest.basis[-1].shape[-1]
+    cell = finest.periods[-1].item() / (reso - 1)  # a tile spans reso - 1 cells (end nodes)
+    assert calls[0]["cell"] == pytest.approx(cell, rel=1.5 / reso)
+
+
+def test_upright_surface_counts_only_where_its_neighbouring_pixels_have_depth():
+    depth = torch.full((48, 64), 2.0)
+    depth[10, 20] = 0  # one hole: it, the pixel left of it and the one above it drop out
+    level = torch.tensor([
+        [1.0, 0, 0, 0],
+        [0, 0, 1, 0],
+        [0, -1, 0, 1.5],
+        [0, 0, 0, 1],
+    ])
+    assert len(dfslam.upright_heights(depth, level, K_SMALL, 2)) == 47 * 63 - 3
+
+
+def test_the_slice_height_leaves_out_the_floors_clutter_below_the_height_quantile():
+    rng = np.random.default_rng(1)
+    walls = rng.uniform(0, 2.4, 5000)
+    clutter = rng.uniform(0.0, 0.02, 700)  # more in one bin than anything else, at the floor
+    objects = rng.uniform(1.0, 1.04, 300)
+    assert dfslam.slice_height(np.concatenate([walls, clutter, objects])) == pytest.approx(
+        1.02, abs=0.04)
+
+
+def test_the_cameras_up_is_the_mean_of_a_column_of_r_not_a_row():
+    T = np.eye(4)
+    T[:3, :3] = [[0, 0, 1], [1, 0, 0], [0, 1, 0]]  # camera y along world z; R's row 1 is x
+    assert dfslam.up_axis(np.stack([T, T])) == 2
+
+
+def test_the_ground_truths_section_is_drawn_on_the_slices_own_two_axes(tiny_model):
+    scene, cfg, model = tiny_model
+    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    g = dfslam.factor_slice(model, 1, 0.2, (verts, faces), pixels=30)  # a slice y = 0.2 m
+    assert g.axes == (0, 2)
+    expected = dfslam.mesh_section(verts, faces, 1, 0.2)[..., [0, 2]]
+    assert len(expected) > 50 and np.allclose(g.section, expected)
+    fig = dfslam.draw_factor_slice(g)
+    segments = [c.get_segments() for ax in fig.axes for c in ax.collections
+                if c.get_label() == "ground-truth mesh"]
+    assert len(segments) == 1 and np.allclose(np.array(segments[0]), expected)
+
+
 def test_a_figure_drawn_twice_is_the_same_png(tmp_path):
     values = [np.linspace(0, 1, 5)] * 6  # z, surface, sdf, alpha, trans, weights
     bands = [np.ones(5, bool)] * 3
@@ -1990,6 +2459,34 @@ def test_slow_tracking_recovers_a_perturbed_pose(tiny_run):
 
 
 # ---- Running a scene, and the command line ---------------------------------------------------
+def test_traj_est_carries_each_frames_own_timestamp_with_a_stride(spy, tmp_path):
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "frames": 4, "stride": 3, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    scene = scene._replace(timestamps=[f"1.{i:03d}" for i in range(len(scene.colour_paths))])
+    spy("slam", slam_at_T0([]))
+    dfslam.run(cfg, scene, str(tmp_path), log=quiet)
+    stamps = [line.split()[0] for line in open(tmp_path / "traj_est.txt")]
+    assert stamps == ["1.000", "1.003", "1.006", "1.009"]
+    gt_stamps = [line.split()[0] for line in open(tmp_path / "traj_gt.txt")]
+    assert gt_stamps == stamps
+
+
+def test_mapping_ms_an_iteration_counts_frame_0s_first_iterations():
+    cfg = dataclasses.replace(small_cfg(), map_iters_first=100, map_iters=10, track_iters=5,
+                              warmup_frames=1, warmup_factor=3)
+    eye = torch.eye(4)
+    steps = [
+        dfslam.Step(eye, None, 0.5, 0.0, 1.0),  # frame 0: 100 mapping iterations in 1 s
+        dfslam.Step(eye, 0.1, None, 0.3, 0.0),  # frame 1: 15 tracking iterations (warm-up)
+        dfslam.Step(eye, 0.1, 0.2, 0.1, 0.5),  # frame 2: 5 tracking and 10 mapping iterations
+    ]
+    m = dfslam.speed_metrics(cfg, steps, wall=2.0)
+    assert m["map_ms_per_iter"] == pytest.approx(1500 / 110)
+    assert m["track_ms_per_iter"] == pytest.approx(400 / 20)
+    assert m["fps"] == pytest.approx(1.5)
+
+
 def test_slow_command_line_is_deterministic_and_writes_outputs(tmp_path, capsys):
     args = ["--scene", TINY, "--frames", "5", "--map-iters-first", "20", "--device", "cpu"]
     assert dfslam.main(args + ["--out", str(tmp_path / "a")]) == 0
@@ -2027,6 +2524,9 @@ def test_slow_the_trajectory_metrics_survive_a_failed_reconstruction(tmp_path, m
     assert metrics["n_frames"] == 3
     assert "ate_rmse_cm" in metrics
     assert "psnr_db" not in metrics  # the reconstruction's, never reached
+    model, cfg, poses = dfslam.load_map(str(tmp_path / "map.pt"))  # the map is kept too
+    assert cfg.frames == 3 and cfg.map_iters_first == 10
+    assert poses.shape == (3, 4, 4)
 
 
 @pytest.mark.parametrize("args,message", [
@@ -2230,6 +2730,29 @@ def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippe
     for k in range(1, 13):
         assert f"\\tag{{{k}}}" in html, k
     assert "<h2" in html and "Sec. 3.1: dictionary factors" in html
+
+
+def test_a_long_runs_line_says_the_time_left():
+    assert dfslam.clock(65) == "1:05"
+    assert dfslam.clock(3725) == "1:02:05"
+    step = dfslam.Step(torch.eye(4), 0.1, None, 0.2, 0.0)
+    line = dfslam.frame_line(4, 700, step, 1.5, 3725)
+    assert line.endswith("1:02:05 left")
+    assert line.startswith("frame    5/700")
+
+
+def test_help_lists_the_flags_in_configs_sections():
+    parser = dfslam.build_parser()
+    groups = {group.title: [a.dest for a in group._group_actions]
+              for group in parser._action_groups}
+    _, sections = dfslam.field_notes()
+    for f in dataclasses.fields(dfslam.Config):
+        assert f.name in groups[sections[f.name]]
+    titles = [title.split(" (")[0] for title in groups]
+    for name in ("representation", "rendering", "losses", "tracking", "mapping", "input", "run"):
+        assert name in titles
+    assert "map_iters" in groups[sections["map_iters"]] and sections["map_iters"].startswith(
+        "mapping")
 
 
 def test_loss_weights_from_scene_json_as_a_list_or_by_name():
@@ -2577,6 +3100,82 @@ def test_tum_back_projection_for_the_bound_uses_fx_for_columns_and_fy_for_rows(t
         y = (v - 2.5) / 600 * z  # rows: fy
         expected.append([x + 1, y + 2, z + 3])
     assert np.allclose(points, expected)
+
+
+class Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_into_a_log_is_a_line_each_tenth_and_on_a_terminal_one_line_rewritten():
+    layout = data_script("scene_layout")
+    log = io.StringIO()
+    for k in range(25):
+        layout.progress(k, 25, out=log)
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 10
+    assert lines[0] == "converted frame 3 of 25 (12 %)"
+    assert lines[-1] == "converted frame 25 of 25 (100 %)"
+    screen = Terminal()
+    for k in range(25):
+        layout.progress(k, 25, out=screen)
+    text = screen.getvalue()
+    assert text.count("\r") == 25 and text.count("\n") == 1 and text.endswith("25 of 25\n")
+
+
+def test_tum_depth_scale_a_flag_over_scene_json_over_tums_and_the_bound_uses_it(tmp_path):
+    prepare = data_script("prepare_tum")
+    src = tmp_path / "recording"
+    src.mkdir()
+    own = {"fx": 500.0, "fy": 500.0, "cx": 319.5, "cy": 239.5}
+
+    def scale(flag, meta):
+        (src / "scene.json").write_text(json.dumps(meta))
+        args = argparse.Namespace(camera=None, distortion=None, bound=None, depth_scale=flag)
+        return prepare.camera_of(str(src), args).depth_scale
+    assert scale(None, own) == 5000.0
+    assert scale(None, {**own, "depth_scale": 1000.0}) == 1000.0
+    assert scale(2000.0, {**own, "depth_scale": 1000.0}) == 2000.0
+
+    depth = np.zeros((6, 8), np.uint16)
+    depth[1, 2] = 1000  # 1 m at a scale of 1000
+    iio.imwrite(tmp_path / "d.png", depth)
+    camera = prepare.Camera(None, (300.0, 600.0, 3.5, 2.5), None, 1000.0, None)
+    points = prepare.surface_points(str(tmp_path / "d.png"), np.eye(4), camera, every=1)
+    assert points[:, 2].tolist() == [1.0]
+
+
+def test_tum_sdf_centre_weight_goes_into_both_trackings_and_mappings_weights():
+    prepare = data_script("prepare_tum")
+    default = dfslam.Config()
+    for freiburg, weight in prepare.SDF_CENTRE.items():
+        cfg = dfslam.as_config(prepare.scene_config(freiburg))
+        assert cfg.track_weights == default.track_weights._replace(sdf_centre=weight)
+        assert cfg.map_weights == default.map_weights._replace(sdf_centre=weight)
+
+
+def test_tum_undistorted_colour_is_rounded_to_8_bits(tmp_path):
+    prepare = data_script("prepare_tum")
+    write_tum(tmp_path / "rec", 1)
+    lens = ["0.3", "-0.2", "0.01", "0.01", "0.1"]
+    prepare.convert([str(tmp_path / "rec"), str(tmp_path / "out"), "--distortion", *lens])
+    raw = next(tiny_frames(1))[0]
+    meta = tiny_meta()
+    intrinsics = tuple(meta[k] for k in ("fx", "fy", "cx", "cy"))
+    exact = prepare.undistort(raw, intrinsics, [float(k) for k in lens])
+    written = iio.imread(tmp_path / "out" / "results" / "frame000000.png").astype(float)
+    assert np.abs(written - exact).max() <= 0.5 + 1e-3
+    assert abs((written - exact).mean()) < 0.1  # truncation would be 0.5 low on average
+
+
+def test_scannet_frames_count_from_the_first_frame_with_a_pose(tmp_path):
+    prepare = data_script("prepare_scannet")
+    write_scannet(tmp_path / "scene0000_00", 8)
+    for i in (0, 1):
+        np.savetxt(tmp_path / "scene0000_00" / "frames" / "pose" / f"{i}.txt",
+                   np.full((4, 4), -np.inf))
+    prepare.convert([str(tmp_path / "scene0000_00"), str(tmp_path / "out"), "--frames", "3"])
+    assert dfslam.load_scene(str(tmp_path / "out")).timestamps == ["2", "3", "4"]
 
 
 # ---- real frames: three of TUM RGB-D fr1/rpy (data/freiburg1_rpy, CC BY 4.0) ------------------

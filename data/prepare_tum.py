@@ -132,7 +132,7 @@ def camera_of(src, args):
     bound = own.get("bound")
     if args.bound:
         bound = np.reshape(args.bound, (3, 2)).tolist()
-    depth_scale = own.get("depth_scale", args.depth_scale)
+    depth_scale = args.depth_scale or own.get("depth_scale", DEPTH_SCALE)
     return Camera(freiburg, intrinsics, distortion, depth_scale, bound)
 
 
@@ -354,7 +354,8 @@ def convert(argv):
     ap.add_argument("--frames", type=int, default=0, help="convert the first N frames (0: all)")
     ap.add_argument("--camera", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"))
     ap.add_argument("--distortion", type=float, nargs=5, metavar=("K1", "K2", "P1", "P2", "K3"))
-    ap.add_argument("--depth-scale", type=float, default=DEPTH_SCALE, help="png units a metre")
+    ap.add_argument("--depth-scale", type=float,
+                    help=f"png units a metre (default SRC/scene.json's, else {DEPTH_SCALE:g})")
     ap.add_argument("--bound", type=float, nargs=6, help="xmin xmax ymin ymax zmin zmax (m); "
                     "default: the surface every frame's depth shows at the ground-truth poses")
     ap.add_argument("--bound-margin", type=float, default=BOUND_MARGIN, help="metres around it")
