@@ -60,7 +60,7 @@ from skimage import measure
 #
 # | paper | equations | here |
 # |---|---|---|
-# | Sec. 3.1, dictionary factors | (1)-(4) | `FactorGrids`, `SceneModel`, `sdf_to_weights`, `render_depth` |
+# | Sec. 3.1, dictionary factors | (1)-(4) | `FactorGrids`, `SceneModel`, `sdf_to_weights` |
 # | Sec. 3.2, feature integration | (5)-(6) | `integrate_features`, `render_rays` |
 # | Sec. 3.3, losses | (7)-(11) | `loss_terms`, `total_loss`, `frame_loss` |
 # | Sec. 3.3, tracking | (12) | `const_velocity`, `track` |
@@ -2096,10 +2096,10 @@ def figure_of_ray(model, cfg, scene, ids, est, n):
 # %% [markdown]
 # ### Tracking one frame again (Eq. (11)-(12))
 #
-# A middle frame tracked again on the final map, from the two starts the question is about: Eq.
-# (12)'s guess from the two previous estimates, and the previous pose. Each iteration's loss and
-# its pose's error against the ground truth (the rotation's is the angle of the relative rotation,
-# $\arccos((\mathrm{tr}\,R - 1)/2)$).
+# A middle frame tracked again on the final map from two starts, to see what the velocity prior
+# is worth: Eq. (12)'s guess from the two previous estimates, and the previous pose itself. Each
+# iteration's loss and its pose's error against the ground truth; the rotation's error is the
+# angle of the relative rotation $R$, $\arccos((\mathrm{tr}\,R - 1)/2)$.
 
 
 # %%
