@@ -179,8 +179,8 @@ class Config:
 # A pose is a rigid motion $\mathbf{T} \in SE(3)$. Tracking and mapping never optimise its sixteen
 # entries: they optimise a twist $\xi = (\rho, \phi) \in \mathbb{R}^6$ applied on the right,
 # $\mathbf{T} = \mathbf{T}_0 \exp(\xi^\wedge)$, so that every iterate is a rotation and a
-# translation. The twist starts at zero each time, so its gradient is the pose's gradient at
-# $\mathbf{T}_0$.
+# translation. The twist starts at zero for each frame tracked and each window mapped: the
+# optimiser moves a small increment around the starting pose, never the matrix itself.
 #
 # A pixel $(u, v)$ casts a ray from the camera centre $\mathbf{o}$ along $\mathbf{d}$, and the
 # paper's samples on it are
