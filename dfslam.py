@@ -136,6 +136,10 @@ class Config:
     track_lr_rot: float = 0.002  # authors' lr_R 0.001 on a quaternion ~ 0.002 rad
     track_betas: tuple = (0.5, 0.999)  # authors: Adam betas for the pose
     track_outlier: float = 10.0  # authors: depth/SDF terms skip rays > 10 x median depth error
+    tracker: str = "adam"  # authors: Adam; "lm": Levenberg-Marquardt on the loss's residuals
+    lm_iters: int = 4  # ours: Levenberg-Marquardt steps a frame, each about 4 Adam steps' work
+    lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a rejected step, /10 kept
+    lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)
     map_every: int = 4  # paper: map every k-th frame (each mapped frame becomes a keyframe)
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
@@ -574,6 +578,13 @@ def render_rays(model, rays_o, rays_d, z_vals, *, beta, detach_color_weights,
     """Colour (R, 3), depth (R,) and samples' SDF (R, S) of rays (R, 3) sampled at z_vals (R, S).
     Detached colour weights (authors, Replica) keep the colour loss from bending geometry."""
     x = rays_o[:, None] + z_vals[..., None] * rays_d[:, None]  # (R, S, 3)
+    return render_points(model, x, z_vals, beta=beta, detach_color_weights=detach_color_weights,
+                         volume_rendering=volume_rendering)
+
+
+def render_points(model, x, z_vals, *, beta, detach_color_weights, volume_rendering=False):
+    """render_rays from the samples' world points x (R, S, 3) at depths z_vals (R, S): the
+    Levenberg-Marquardt tracker differentiates each residual with respect to these points."""
     sdf, f_a = model.sdf_and_features(x.reshape(-1, 3))
     sdf = sdf.view(z_vals.shape)  # (R, S)
     f_a = f_a.view(*z_vals.shape, -1)  # (R, S, C)
@@ -715,6 +726,21 @@ def total_loss(terms, weights):
     return sum(w * term for w, term in zip(weights, terms))  # Eq. (11)
 
 
+def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier):
+    """Which rays (R,) the terms see: `seen`, those with depth whose measured surface point lies
+    inside the bound (3, 2), every term; `geo`, those of them whose depth error against the
+    rendered depth (R,) is at most `outlier` x the median, the depth and SDF terms."""
+    x = rays_o + depth_m[:, None] * rays_d  # measured surface points (R, 3)
+    inside = ((x >= bound[:, 0]) & (x <= bound[:, 1])).all(-1)
+    seen = (depth_m > 0) & inside  # (R,)
+
+    # The median over the seen rays, without boolean indexing (that would wait for the host).
+    err = (depth_m - depth).abs()
+    median = torch.where(seen, err, torch.nan).nanmedian()
+    geo = seen & ~(err > outlier * median)  # ~(>): outlier = inf keeps every seen ray
+    return seen, geo
+
+
 def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier):
     """Eq. (11) and its terms for pixels uv (R, 2) seen from c2w (R, 4, 4), measured rgb_m
     (R, 3), depth_m (R,). Rays without depth, or whose measured surface point lies outside the
@@ -722,18 +748,7 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier)
     median skip the depth and SDF terms."""
     rays_o, rays_d = pixel_rays(uv.float(), K, c2w)
     rgb, depth, sdf, z_vals = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
-
-    x = rays_o + depth_m[:, None] * rays_d  # measured surface points (R, 3)
-    lo = model.geo.bound[:, 0]
-    hi = model.geo.bound[:, 1]
-    inside = ((x >= lo) & (x <= hi)).all(-1)
-    seen = (depth_m > 0) & inside  # (R,)
-
-    # The median over the seen rays, without boolean indexing (that would wait for the host).
-    err = (depth_m - depth.detach()).abs()
-    median = torch.where(seen, err, torch.nan).nanmedian()
-    geo = seen & ~(err > outlier * median)  # ~(>): outlier = inf keeps every seen ray
-
+    seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(), outlier)
     terms = loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, tr=cfg.tr,
                        centre_band=cfg.centre_band)
     return total_loss(terms, weights), terms
@@ -772,12 +787,14 @@ def initial_pose(poses):
 
 
 def track_iters(cfg, n):
-    """Tracking iterations of frame n. Eq. (12) needs two earlier poses, so frame 1 starts from
-    frame 0's pose, and Adam's steps of about lr each cannot cover a 2-3 cm move in track_iters:
-    until the velocity prior rests on tracked motion, frames get warmup_factor x more."""
+    """Tracking iterations of frame n (lm_iters with tracker = "lm"). Eq. (12) needs two earlier
+    poses, so frame 1 starts from frame 0's pose, and Adam's steps of about lr each cannot
+    cover a 2-3 cm move in track_iters: until the velocity prior rests on tracked motion,
+    frames get warmup_factor x more."""
+    iters = cfg.lm_iters if cfg.tracker == "lm" else cfg.track_iters
     if 1 <= n <= cfg.warmup_frames:
-        return cfg.track_iters * cfg.warmup_factor
-    return cfg.track_iters
+        return iters * cfg.warmup_factor
+    return iters
 
 
 # %% [markdown]
@@ -829,10 +846,205 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         model.requires_grad_(True)
 
 
+# %% [markdown]
+# ### Tracking by Levenberg-Marquardt (ours)
+#
+# Every term of Eq. (7)-(10) is a mean of squared residuals, so Eq. (11) is a weighted sum of
+# squares, $\mathcal{L}(\xi) = \sum_k r_k(\xi)^2$, with each residual scaled by
+# $\sqrt{\lambda / n}$ for its term's weight $\lambda$ and count $n$. Such a loss has its own
+# optimiser, the one DVO-SLAM and KinectFusion track with: linearise
+# $r(\xi + \delta) \approx r + J\delta$ and solve
+#
+# $$
+# \left(J^\top J + \mu \, \mathrm{diag}(J^\top J)\right) \delta = -J^\top r
+# $$
+#
+# for the step. With $\mu \to 0$ it is Gauss-Newton's; a step that raises the loss is refused
+# and $\mu$ grows tenfold (towards small gradient steps), a kept one shrinks it. It has no
+# learning rate, and its steps are as long as the loss says, where Adam's are about its rate
+# whatever the gradient. It needs a loss that stays the same function between steps, so the
+# pixels and their samples are drawn once a frame.
+#
+# The Jacobian $J$ is $6$ columns wide: one per component of the twist. Each residual depends on
+# the samples of one ray only, and each SDF residual on one sample only, so giving every sample
+# its own copy of the increment and back-propagating once per ray residual (colour's three,
+# depth's one) and once for all SDF residuals yields every row.
+
+
+# %%
+class Linearised(NamedTuple):
+    """Eq. (11)'s residuals at a pose, with what their Jacobian needs: per ray (R, 4), colour's
+    three and depth's one; per sample (R, S), the SDF terms'; each sample's copy of the twist
+    increment (rho, phi), both (R, S, 3), from which they were computed."""
+    per_ray: torch.Tensor
+    per_sample: torch.Tensor
+    rho: torch.Tensor
+    phi: torch.Tensor
+
+    def residuals(self):
+        """All residuals, detached (R * (4 + S),), whose squares sum to Eq. (11)."""
+        return torch.cat([self.per_ray.reshape(-1), self.per_sample.reshape(-1)]).detach()
+
+
+def mean_scale(mask):
+    """sqrt(1 / count) where mask (R,) is set: a masked mean of squares as a sum of squares."""
+    return mask / mask.sum().clamp(min=1).sqrt()
+
+
+def ray_mean_scale(mask):
+    """The same for ray_mean (R, S): a mean over each ray's masked samples, then over rays."""
+    count = mask.sum(-1, keepdim=True)  # (R, 1)
+    rays = (count > 0).sum()
+    return mask / (count.clamp(min=1) * rays.clamp(min=1)).sqrt()
+
+
+def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band, weights):
+    """Eq. (11) as residuals whose squares sum to total_loss(loss_terms(...)), arguments as
+    loss_terms' -> per ray (R, 4), per sample (R, S). A sample is in one SDF band at most."""
+    front, centre, tail = sample_masks(z_vals, depth_m, tr=tr, centre_band=centre_band)
+    front = front & geo[:, None]  # (R, S)
+    centre = centre & geo[:, None]
+    tail = tail & geo[:, None]
+    lam = weights
+
+    colour = (rgb_m - rgb) * (lam.colour / 3) ** 0.5 * mean_scale(seen)[:, None]  # Eq. (7)
+    depth = (depth_m - depth) * lam.depth ** 0.5 * mean_scale(geo)  # Eq. (8)
+    free_space = (sdf - 1) * lam.free_space ** 0.5 * ray_mean_scale(front)  # Eq. (9)
+    band = (lam.sdf_centre ** 0.5 * ray_mean_scale(centre)
+            + lam.sdf_tail ** 0.5 * ray_mean_scale(tail))
+    sdf_band = (sdf * tr + z_vals - depth_m[:, None]) * band  # Eq. (10), both bands
+
+    per_ray = torch.cat([colour, depth[:, None]], -1)  # (R, 4)
+    return per_ray, free_space + sdf_band
+
+
+# %%
+def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m):
+    """Eq. (11)'s residuals for pixels uv (R, 2) seen from T (4, 4), samples at z_vals (R, S),
+    with the tracking weights and outlier rule -> Linearised. Each sample's point is moved by
+    its own increment, p + rho + phi x p in the camera: exp(xi) p to first order, so the
+    derivatives at zero are the exponential's."""
+    fx, fy, cx, cy = K
+    u = uv[:, 0].to(z_vals.dtype)
+    v = uv[:, 1].to(z_vals.dtype)
+    d_cam = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], -1)  # (R, 3)
+    p = z_vals[..., None] * d_cam[:, None]  # camera coordinates of the samples (R, S, 3)
+
+    rho = torch.zeros_like(p, requires_grad=True)
+    phi = torch.zeros_like(p, requires_grad=True)
+    moved = p + rho + torch.linalg.cross(phi, p, dim=-1)
+    R = T[:3, :3]
+    t = T[:3, 3]
+    x = moved @ R.T + t  # world (R, S, 3)
+
+    rgb, depth, sdf = render_points(model, x, z_vals, beta=cfg.beta,
+                                    detach_color_weights=cfg.detach_color_weights,
+                                    volume_rendering=cfg.volume_rendering)
+    rays_o = t.expand(len(uv), 3)
+    rays_d = d_cam @ R.T
+    seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(),
+                          cfg.track_outlier)
+    per_ray, per_sample = residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo,
+                                    tr=cfg.tr, centre_band=cfg.centre_band,
+                                    weights=cfg.track_weights)
+    return Linearised(per_ray, per_sample, rho, phi)
+
+
+def jacobian(lin):
+    """The residuals' Jacobian (R * (4 + S), 6) in Linearised.residuals' order, with respect to
+    the twist (rho, phi) applied on the right of the pose."""
+    rows = []
+    for k in range(lin.per_ray.shape[1]):  # a ray residual moves with all of its samples
+        grads = torch.autograd.grad(lin.per_ray[:, k].sum(), (lin.rho, lin.phi),
+                                    retain_graph=True)
+        rows.append(torch.cat(grads, -1).sum(1))  # (R, 6)
+    grads = torch.autograd.grad(lin.per_sample.sum(), (lin.rho, lin.phi))
+    per_ray = torch.stack(rows, 1).reshape(-1, 6)  # (R * 4, 6)
+    per_sample = torch.cat(grads, -1).reshape(-1, 6)  # (R * S, 6): a sample's own
+    return torch.cat([per_ray, per_sample])
+
+
+# %%
+def lm_step(J, r, damping):
+    """Levenberg-Marquardt's step (6,) for Jacobian J (M, 6) and residuals r (M,)."""
+    H = J.T @ J
+    A = H + damping * torch.diag(H.diagonal())
+    return -torch.linalg.solve(A, J.T @ r)
+
+
+def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
+    """Levenberg-Marquardt on track_pixels pixels drawn once, and their samples: yields the pose
+    (4, 4) and its loss (), Eq. (11), at the start and after each of up to iters steps (a
+    refused step keeps the pose), stopping once a step is under lm_tol; nothing when no valid
+    depth lies clear of the border."""
+    H, W = depth.shape
+    e = cfg.track_edge // cfg.downscale
+    usable = depth > 0
+    frac = usable[e:H - e, e:W - e].float().mean().item()
+    if not frac > 0:
+        return
+
+    uv = sample_pixels(usable[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
+    rgb_m = colour[uv[:, 1], uv[:, 0]]  # (R, 3)
+    depth_m = depth[uv[:, 1], uv[:, 0]]  # (R,)
+    z_vals = sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
+                      halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=gen)  # (R, S), fixed
+
+    model.requires_grad_(False)  # the map is frozen
+    try:
+        T = T_init
+        lin = linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
+        r = lin.residuals()
+        J = jacobian(lin)
+        loss = r.square().sum()
+        yield T, loss
+
+        damping = cfg.lm_damping
+        for _ in range(iters):
+            delta = lm_step(J, r, damping)
+            T_new = orthonormalize(T @ se3_exp(delta))
+            lin = linearise(model, cfg, K, uv, T_new, z_vals, rgb_m, depth_m)
+            r_new = lin.residuals()
+            loss_new = r_new.square().sum()
+            if loss_new < loss:  # kept: towards Gauss-Newton
+                T, r, loss = T_new, r_new, loss_new
+                J = jacobian(lin)
+                damping = damping / 10
+            else:  # refused: towards a short gradient step
+                damping = damping * 10
+            yield T, loss
+
+            if delta.abs().max() < cfg.lm_tol:
+                break
+    finally:
+        model.requires_grad_(True)
+
+
+def track_lm(model, cfg, K, colour, depth, T_init, gen, iters):
+    """Tracking as track, by Levenberg-Marquardt (lm_steps) -> the last pose (4, 4), the
+    lowest loss, and that loss, or (T_init, None) when no valid depth lies clear of the border."""
+    T = T_init
+    loss = None
+    for T, loss in lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
+        pass
+    if loss is None:
+        return T_init, None
+    return T, loss.item()
+
+
+# %% [markdown]
+# `track` is what the loop calls: Adam's iterations keeping the lowest-loss pose seen (the
+# authors'), or Levenberg-Marquardt's last, by `tracker`.
+
+
+# %%
 def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
     """Pose-only optimisation of one frame (H, W, 3), (H, W) on the frozen map, from T_init
     (4, 4), for iters (default track_iters): the pose with the lowest loss seen (as the authors)
-    and that loss, or (T_init, None) when no valid depth lies clear of the border."""
+    and that loss, or (T_init, None) when no valid depth lies clear of the border. With
+    tracker = "lm", Levenberg-Marquardt's pose and loss instead (track_lm, default lm_iters)."""
+    if cfg.tracker == "lm":
+        return track_lm(model, cfg, K, colour, depth, T_init, gen, iters or cfg.lm_iters)
     if iters is None:
         iters = cfg.track_iters
     best_loss = torch.tensor(float("inf"), device=depth.device)
@@ -870,25 +1082,28 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
 class Keyframe:
     """A mapped frame, kept in 5 bytes a pixel: colour (H, W, 3) uint8; depth (H, W) in the
     sensor's uint16 units, held in an int16 tensor (the same bits: torch's uint16 is partial);
-    the pose c2w (4, 4), which later windows refine; its fraction of pixels with depth."""
+    the pose c2w (4, 4), which later windows refine; its fraction of pixels with depth; its
+    frame number in the run (-1: none given)."""
     colour: torch.Tensor
     depth: torch.Tensor
     c2w: torch.Tensor
     depth_scale: float
     valid_frac: float
+    n: int = -1
 
     def depth_metres(self):
         """The depth (H, W) in metres: the int16 bits read back as uint16 units."""
         return (self.depth.int() & 0xFFFF).float() / self.depth_scale
 
 
-def make_keyframe(colour, depth, c2w, depth_scale):
-    """A Keyframe of colour (H, W, 3) in [0, 1] and depth (H, W) in metres (exact round trip)."""
+def make_keyframe(colour, depth, c2w, depth_scale, n=-1):
+    """A Keyframe of colour (H, W, 3) in [0, 1] and depth (H, W) in metres (exact round trip)
+    of frame n."""
     colour8 = (colour * 255).round().to(torch.uint8)
     units = (depth * depth_scale).round().int()  # (H, W) in [0, 65535]
     bits = torch.where(units > 32767, units - 65536, units).to(torch.int16)
     valid_frac = (depth > 0).float().mean().item()
-    return Keyframe(colour8, bits, c2w, depth_scale, valid_frac)
+    return Keyframe(colour8, bits, c2w, depth_scale, valid_frac, n)
 
 
 # %%
@@ -1035,12 +1250,14 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
 # %%
 class Step(NamedTuple):
     """What the loop reports for a frame: its pose (4, 4), the tracking and mapping losses
-    (None: not run) and the seconds each took."""
+    (None: not run), the seconds each took, and after a mapping every keyframe's pose as the
+    windows have refined it so far, {frame number: (4, 4)} (None: not mapped)."""
     pose: torch.Tensor
     track_loss: float
     map_loss: float
     track_s: float
     map_s: float
+    keyframes: dict = None
 
 
 def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
@@ -1059,13 +1276,41 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
 
         t1 = time.perf_counter()
         map_loss = None
+        refined = None
         is_keyframe = n % cfg.map_every == 0 or n == n_frames - 1
         if is_keyframe and bool((depth > 0).any()):
-            frame = make_keyframe(colour, depth, T, depth_scale)
+            frame = make_keyframe(colour, depth, T, depth_scale, n)
             T, map_loss = map_keyframe(model, cfg, K, keyframes, frame, gen)
+            refined = {kf.n: kf.c2w for kf in keyframes}
 
         poses.append(T)
-        yield Step(T, track_loss, map_loss, t1 - t0, time.perf_counter() - t1)
+        yield Step(T, track_loss, map_loss, t1 - t0, time.perf_counter() - t1, refined)
+
+
+# %% [markdown]
+# The windows go on refining keyframe poses long after each frame was tracked, so the trajectory
+# a run ends with is not the one it tracked: each keyframe takes its last refined pose, and every
+# other frame moves with the keyframe it was tracked after, keeping its pose relative to that
+# keyframe as tracking left it (the evaluated trajectory of ESLAM, NICE-SLAM and the authors
+# holds the keyframes' refined poses). Tracking found a frame's pose on the map that keyframe's
+# window had just fitted, so when a later window moves the keyframe, the frame moves with it.
+
+
+# %%
+def final_trajectory(tracked, keyframes):
+    """The run's final poses (N, 4, 4) from those as tracked (N, 4, 4), numpy, and the keyframes'
+    last poses {frame number: (4, 4)}: a keyframe's refined pose; another frame's tracked pose
+    carried with the keyframe before it, T_k' T_k^-1 T_n (as tracked before it: as is)."""
+    final = tracked.copy()
+    anchor = None
+    for n in range(len(tracked)):
+        if n in keyframes:
+            anchor = n
+            final[n] = keyframes[n]
+        elif anchor is not None:
+            moved = keyframes[anchor] @ np.linalg.inv(tracked[anchor])
+            final[n] = moved @ tracked[n]
+    return final
 
 
 # %% [markdown]
@@ -2123,39 +2368,61 @@ def pose_error(T, gt):
 
 
 def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
-    """Track frame (colour, depth) from each of starts (a dict: name -> (4, 4)) for iters, the
-    generator seeded alike each time -> TrackTrace; gt (4, 4) numpy or None."""
+    """Track frame (colour, depth) from each of starts (a dict: name -> (4, 4)) for iters with
+    cfg's tracker, the generator seeded alike each time -> TrackTrace, the poses after 0, 1, 2
+    ... steps (rows padded with nan where Levenberg-Marquardt stopped early); gt (4, 4) numpy
+    or None."""
     colour, depth = frame
+    steps_of = lm_steps if cfg.tracker == "lm" else track_steps
     rows = []
     for T_init in starts.values():
         gen = torch.Generator(depth.device).manual_seed(seed)
-        steps = track_steps(model, cfg, K, colour, depth, T_init, gen, iters)
+        steps = steps_of(model, cfg, K, colour, depth, T_init, gen, iters)
         row = []
         for T, loss in steps:
             row.append((T.cpu().double().numpy(), loss.item()))
         rows.append(row)
 
-    poses = np.array([[T for T, _ in row] for row in rows])  # (starts, iters, 4, 4)
-    loss = np.array([[value for _, value in row] for row in rows])  # (starts, iters)
-
-    errors = np.full((*loss.shape, 2), np.nan)
-    if gt is not None:
-        for k, row in enumerate(poses):
-            errors[k] = [pose_error(T, gt) for T in row]
+    width = max(len(row) for row in rows)
+    poses = np.full((len(rows), width, 4, 4), np.nan)  # (starts, steps, 4, 4)
+    loss = np.full((len(rows), width), np.nan)  # (starts, steps)
+    errors = np.full((len(rows), width, 2), np.nan)
+    for k, row in enumerate(rows):
+        for i, (T, value) in enumerate(row):
+            poses[k, i] = T
+            loss[k, i] = value
+            if gt is not None:
+                errors[k, i] = pose_error(T, gt)
     return TrackTrace(
         starts=tuple(starts),
         loss=loss,
         trans_cm=errors[..., 0],
         rot_deg=errors[..., 1],
-        kept=loss.argmin(1),  # the first lowest, as track's strict "<" keeps
+        kept=np.nanargmin(loss, 1),  # the first lowest, as track's strict "<" keeps
         poses=poses,
     )
 
 
+def join_traces(a, b):
+    """Two TrackTraces as one, b's starts after a's, the shorter rows padded with nan."""
+    width = max(a.loss.shape[1], b.loss.shape[1])
+
+    def padded(x):
+        shape = (x.shape[0], width - x.shape[1], *x.shape[2:])
+        return np.concatenate([x, np.full(shape, np.nan)], 1)
+
+    arrays = {}
+    for name in ("loss", "trans_cm", "rot_deg", "poses"):
+        arrays[name] = np.concatenate([padded(getattr(a, name)), padded(getattr(b, name))])
+    return TrackTrace(starts=a.starts + b.starts, kept=np.concatenate([a.kept, b.kept]),
+                      **arrays)
+
+
 # %%
-def draw_tracking(t, title, budget):
-    """TrackTrace -> a Figure: loss, translation and rotation error per iteration, a line a
-    start, the kept iteration starred and the run's budget of iterations dotted."""
+def draw_tracking(t, title, budgets):
+    """TrackTrace -> a Figure: loss, translation and rotation error after each step, a line a
+    start (and tracker), the kept pose starred, and each tracker's budget of steps in a run
+    dotted (budgets: {label: steps})."""
     fig = Figure(figsize=(13, 4.4))
     axes = fig.subplots(1, 3)
 
@@ -2165,30 +2432,33 @@ def draw_tracking(t, title, budget):
         (t.rot_deg, "rotation error [degrees]"),
     ]
 
-    steps = np.arange(1, t.loss.shape[1] + 1)
+    steps = np.arange(t.loss.shape[1])  # 0: the start
     for ax, (values, label) in zip(axes, series):
         for k, name in enumerate(t.starts):
-            line = ax.plot(steps, values[k], ".-", label=f"from {name}")[0]
+            style = "s--" if name.startswith("Levenberg") else ".-"
+            line = ax.plot(steps, values[k], style, ms=4, label=name)[0]
             kept = t.kept[k]
             colour = line.get_color()
             ax.plot(steps[kept], values[k, kept], "*", ms=14, color=colour)
 
-        ax.axvline(budget, color="0.4", ls=":", label=f"the run's {budget} iterations")
-        ax.set_xlabel("iteration")
+        for (what, budget), dots in zip(budgets.items(), (":", "-.")):
+            ax.axvline(budget, color="0.4", ls=dots, label=what)
+        ax.set_xlabel("steps taken (0: the start)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
 
     axes[0].set_yscale("log")
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=7)
 
-    fig.suptitle(title + " (stars: the lowest loss, the pose tracking keeps)")
+    fig.suptitle(title + " (stars: the pose tracking keeps)")
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.13, top=0.85, wspace=0.3)
     return fig
 
 
 def figure_of_tracking(model, cfg, scene, ids, est, n):
-    """Frame ids[n] tracked again on the final map, from Eq. (12)'s guess and from the previous
-    pose, for 1.5 x the run's iterations; None before the third frame."""
+    """Frame ids[n] tracked again on the final map by Adam and by Levenberg-Marquardt, each
+    from Eq. (12)'s guess and from the previous pose, for 1.5 x its budget in the run's
+    settings; None before the third frame."""
     if n < 2:
         return None
 
@@ -2206,11 +2476,21 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
     if scene.poses is not None and np.isfinite(scene.poses[ids[n]]).all():
         truth = scene.poses[ids[n]]
 
-    budget = track_iters(cfg, n)
-    iters = budget + budget // 2  # past the budget: does either start still improve?
-    trace = tracking_trace(model, cfg, scene.K, frame, starts, truth, iters=iters, seed=cfg.seed)
+    traces = []
+    budgets = {}
+    for name, tracker in (("Adam", "adam"), ("Levenberg-Marquardt", "lm")):
+        c = dataclasses.replace(cfg, tracker=tracker)
+        budget = track_iters(c, n)
+        iters = budget + budget // 2  # past the budget: does either start still improve?
+        named = {f"{name}, from {k}": T for k, T in starts.items()}
+        traces.append(tracking_trace(model, c, scene.K, frame, named, truth, iters=iters,
+                                     seed=cfg.seed))
+        # Adam's last iteration moves a pose it never evaluates; LM evaluates each step.
+        steps = budget - 1 if tracker == "adam" else budget
+        budgets[f"{name}: the budget's {steps} steps"] = steps
+
     title = f"Tracking (Eq. 11-12): frame {ids[n]} again on the final map"
-    return draw_tracking(trace, title, budget)
+    return draw_tracking(join_traces(*traces), title, budgets)
 
 
 # %% [markdown]
@@ -2481,8 +2761,8 @@ def write_figures(model, cfg, scene, ids, est, out_dir):
 # ## Running a scene
 #
 # `run` is the loop with what a user needs around it: the device, the model, a line printed a
-# frame, and `traj_est.txt` and `steps.txt` written frame by frame, so an interrupted run keeps
-# what it did.
+# frame, `traj_tracked.txt` and `steps.txt` written frame by frame, so an interrupted run keeps
+# what it did, and when the loop ends `traj_est.txt`, the final trajectory.
 
 
 # %%
@@ -2526,13 +2806,18 @@ def frame_line(n, n_frames, step, dist_cm, left_s):
             f"  |t - t_gt| {dist_cm:5.2f} cm  {clock(left_s):>7} left")
 
 
+def write_traj(path, scene, ids, poses):
+    """A trajectory of frames ids, poses (N, 4, 4), in TUM's format with their timestamps."""
+    with open(path, "w") as f:
+        for i, pose in zip(ids, poses):
+            f.write(tum_line(scene.timestamps[i], pose) + "\n")
+
+
 def write_traj_gt(path, scene, ids):
     """traj_gt.txt beside traj_est.txt: the frames with finite ground truth -> their mask (N,)."""
     gt = scene.poses[ids]
     ok = np.isfinite(gt).all((1, 2))
-    with open(path, "w") as f:
-        for i, pose in zip(np.array(ids)[ok], gt[ok]):
-            f.write(tum_line(scene.timestamps[i], pose) + "\n")
+    write_traj(path, scene, np.array(ids)[ok], gt[ok])
     return ok
 
 
@@ -2564,9 +2849,10 @@ def speed_metrics(cfg, steps, wall):
 
 # %%
 def run(cfg, scene, out_dir, log=print):
-    """The SLAM loop over a prepared scene, writing traj_est.txt and steps.txt (a line a frame,
-    flushed: an interrupted run keeps what it did) and printing a line a frame. Returns the
-    metrics dict, the model and the estimated poses (N, 4, 4)."""
+    """The SLAM loop over a prepared scene, writing traj_tracked.txt and steps.txt (a line a
+    frame, flushed: an interrupted run keeps what it did), printing a line a frame, and at the
+    end traj_est.txt, the final trajectory. Returns the metrics dict (the ATE of the final
+    trajectory, and as tracked), the model and the final poses (N, 4, 4)."""
     device = pick_device(cfg.device)
     ids = frame_ids(cfg, scene)
     torch.manual_seed(cfg.seed)  # the decoders' initialisation
@@ -2584,21 +2870,24 @@ def run(cfg, scene, out_dir, log=print):
     steps = slam(model, cfg, scene.K, frames, T0, gen, n_frames=len(ids),
                  depth_scale=scene.depth_scale)
 
-    est = []
+    tracked = []
     done = []
+    keyframes = {}
     start = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
-    traj = open(os.path.join(out_dir, "traj_est.txt"), "w")
+    traj = open(os.path.join(out_dir, "traj_tracked.txt"), "w")
     lines = open(os.path.join(out_dir, "steps.txt"), "w")
     lines.write(STEPS_HEADER)
     with traj, lines:
         for n, step in enumerate(steps):
-            est.append(step.pose.cpu().double().numpy())
+            tracked.append(step.pose.cpu().double().numpy())
             done.append(step)
+            if step.keyframes is not None:
+                keyframes = step.keyframes
             dist = np.nan
             if gt is not None:
-                dist = 100 * np.linalg.norm(est[-1][:3, 3] - gt[n, :3, 3])
-            traj.write(tum_line(scene.timestamps[ids[n]], est[-1]) + "\n")
+                dist = 100 * np.linalg.norm(tracked[-1][:3, 3] - gt[n, :3, 3])
+            traj.write(tum_line(scene.timestamps[ids[n]], tracked[-1]) + "\n")
             lines.write(step_line(n, step, dist) + "\n")
             traj.flush()  # an interrupted run keeps what it did
             lines.flush()
@@ -2607,12 +2896,18 @@ def run(cfg, scene, out_dir, log=print):
             pace = (time.perf_counter() - start) / (n + 1)
             log(frame_line(n, len(ids), step, dist, pace * (len(ids) - n - 1)))
 
-    est = np.stack(est)
+    tracked = np.stack(tracked)
+    refined = {n: T.cpu().double().numpy() for n, T in keyframes.items()}
+    est = final_trajectory(tracked, refined)
+    write_traj(os.path.join(out_dir, "traj_est.txt"), scene, ids, est)
+
     metrics = {"n_frames": len(ids), "n_params": n_params, "n_params_2e20": n_params / 2 ** 20}
     metrics.update(speed_metrics(cfg, done, time.perf_counter() - start))
     if gt is not None:  # traj_gt.txt and the ATE over the frames with finite ground truth
         ok = write_traj_gt(os.path.join(out_dir, "traj_gt.txt"), scene, ids)
         metrics.update(ate(est[ok, :3, 3], gt[ok, :3, 3]))
+        as_tracked = ate(tracked[ok, :3, 3], gt[ok, :3, 3])
+        metrics.update({f"tracked_{k}": v for k, v in as_tracked.items()})
     return metrics, model, est
 
 
@@ -2715,6 +3010,7 @@ def as_config(values, source="config"):
         raise InputError(f"{source}: {e}") from None
     need(len(cfg.basis_dims) == len(cfg.basis_resos) == len(cfg.freq_bands),
          f"{source}: basis_dims, basis_resos and freq_bands: one value a level")
+    need(cfg.tracker in ("adam", "lm"), f"{source}: tracker is 'adam' or 'lm', not {cfg.tracker!r}")
     return cfg
 
 
@@ -2749,7 +3045,11 @@ def summary(m, name, out):
              f"{m['wall_s']:.1f} s in all")
     size = (f"  {m['n_params']:,} parameters ({m['n_params_2e20']:.2f} x 2^20, "
             f"the paper's Table 5 'MB')")
-    return "\n".join(["", header, row, "", speed, size, f"  written to {out}/"])
+    lines = ["", header, row, "", speed, size]
+    if "tracked_ate_rmse_cm" in m:
+        lines.insert(3, f"  ATE of the final trajectory (traj_est.txt); as tracked "
+                        f"(traj_tracked.txt) {m['tracked_ate_rmse_cm']:.3f} cm")
+    return "\n".join(lines + [f"  written to {out}/"])
 
 
 def write_json(path, value):

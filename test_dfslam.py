@@ -6,6 +6,7 @@ properties the paper states, and end-to-end runs on data/tiny. The sections foll
     python -m pytest -q -k "not slow"    # without the tests that run SLAM (names with 'slow')
 """
 import argparse
+import copy
 import dataclasses
 import importlib.util
 import inspect
@@ -1041,6 +1042,163 @@ def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, spy)
     torch.testing.assert_close(second[0], T)  # the first frame is held
 
 
+# ---- Tracking by Levenberg-Marquardt ---------------------------------------------------------
+def lm_problem(tiny_model, dtype=torch.float32, **changes):
+    """Frame 0 of data/tiny, 200 of its pixels with fixed samples, the map fitted to it, and a
+    pose 1.5 cm and 1.4 degrees off its true one, all in dtype."""
+    scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, **changes)
+    colour, depth, gt = tiny_frame(scene, 0)
+    g = torch.Generator().manual_seed(1)
+    uv = dfslam.sample_pixels((depth > 0)[None], 200, 1.0, g, edge=4)[0]
+    rgb_m = colour[uv[:, 1], uv[:, 0]].to(dtype)
+    depth_m = depth[uv[:, 1], uv[:, 0]].to(dtype)
+    z = dfslam.sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
+                        halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=g)
+    off = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01], dtype=dtype)
+    T = gt.to(dtype) @ dfslam.se3_exp(off)
+    return cfg, scene.K, uv, T, z, rgb_m, depth_m
+
+
+def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model):
+    scene, _, model = tiny_model
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model)
+    lin = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
+    assert lin.per_ray.shape == (200, 4)
+    assert lin.per_sample.shape == z.shape
+
+    rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, T.expand(200, 4, 4))
+    rgb, depth, sdf = dfslam.render_rays(model, rays_o, rays_d, z, beta=cfg.beta,
+                                         detach_color_weights=True)
+    seen, geo = dfslam.rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth,
+                                 cfg.track_outlier)
+    terms = dfslam.loss_terms(rgb, depth, sdf, z, rgb_m, depth_m, seen, geo, tr=cfg.tr,
+                              centre_band=cfg.centre_band)
+    loss = dfslam.total_loss(terms, cfg.track_weights)
+    assert lin.residuals().square().sum().item() == pytest.approx(loss.item(), rel=1e-5)
+
+    # Term by term: one weight at a time.
+    for k, name in enumerate(dfslam.Losses._fields):
+        only = dfslam.Losses(*[float(j == k) for j in range(5)])
+        one = dfslam.linearise(model, dataclasses.replace(cfg, track_weights=only), K, uv, T,
+                               z, rgb_m, depth_m)
+        assert one.residuals().square().sum().item() == pytest.approx(terms[k].item(),
+                                                                      rel=1e-5), name
+
+
+def central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h):
+    """The residuals' Jacobian (M, 6) by central differences of T exp(+-h e_k)."""
+    columns = []
+    for k in range(6):
+        e = torch.zeros(6, dtype=T.dtype)
+        e[k] = h
+        ahead = dfslam.linearise(model, cfg, K, uv, T @ dfslam.se3_exp(e), z, rgb_m, depth_m)
+        behind = dfslam.linearise(model, cfg, K, uv, T @ dfslam.se3_exp(-e), z, rgb_m, depth_m)
+        columns.append((ahead.residuals() - behind.residuals()) / (2 * h))
+    return torch.stack(columns, 1)
+
+
+def test_the_jacobian_is_the_residuals_derivative_along_each_twist_axis(tiny_model):
+    """In float64, against central differences of T exp(+-h e_k): every row, where the colour
+    weights are not detached; where they are (the authors'), the depth and SDF rows, and the
+    colour rows are the derivative through the features alone, as Adam's gradient is."""
+    scene, _, model = tiny_model
+    model = copy.deepcopy(model).double()
+    model.requires_grad_(False)
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, torch.float64,
+                                                  detach_color_weights=False)
+    J = dfslam.jacobian(dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m))
+    slow = central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h=1e-7)
+    assert J.shape == (200 * (4 + z.shape[1]), 6)
+    assert (J - slow).norm() < 1e-4 * slow.norm()
+    close = torch.isclose(J, slow, rtol=1e-5, atol=1e-6 * slow.abs().max().item())
+    assert close.float().mean() > 0.999  # the rest: a sample within h of a lookup cell's face
+
+    cfg = dataclasses.replace(cfg, detach_color_weights=True)
+    detached = dfslam.jacobian(dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m))
+    rows = torch.arange(len(J))
+    colour = (rows < 800) & (rows % 4 != 3)  # per ray: colour's three, then depth's one
+    torch.testing.assert_close(detached[~colour], J[~colour])
+    assert (detached[colour] - J[colour]).norm() > 0.1 * J[colour].norm()
+
+
+@pytest.fixture(scope="module")
+def frame0_map(tiny_model):
+    """tiny_model's map fitted 200 iterations more to frame 0 at its true pose (a few seconds):
+    a field whose loss has its minimum within a millimetre of that pose."""
+    scene, cfg, model = tiny_model
+    model = copy.deepcopy(model)
+    colour, depth, T0 = tiny_frame(scene, 0)
+    kf = dfslam.make_keyframe(colour, depth, T0, scene.depth_scale)
+    gen = torch.Generator().manual_seed(0)
+    dfslam.map_window(model, cfg, scene.K, [kf], gen, iters=200, n_fixed=1)
+    return scene, cfg, model
+
+
+def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map, spy):
+    """On a map fitted to frame 0 at its true pose: from 1.5 cm and 1.4 degrees off, within
+    1 mm and 0.1 degrees in 5 steps, where Adam's 12 (the tiny scene's) stay 10 x further;
+    the same pixels and samples every step, and the loss returned is Eq. (11) at the pose."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
+    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=5)
+    calls = spy("linearise")
+    T, loss = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
+    trans_cm, rot_deg = dfslam.pose_error(T.double().numpy(), gt.double().numpy())
+    assert trans_cm < 0.1
+    assert rot_deg < 0.1
+    assert is_rotation(T[:3, :3])
+
+    assert 2 <= len(calls) <= 6  # the start, then one a step
+    first = calls[0]
+    again = dfslam.linearise(model, lm, scene.K, first["uv"], T, first["z_vals"],
+                             first["rgb_m"], first["depth_m"])
+    assert again.residuals().square().sum().item() == pytest.approx(loss, rel=1e-4)
+    for c in calls[1:]:  # the same pixels and samples every step
+        assert torch.equal(c["uv"], first["uv"]) and torch.equal(c["z_vals"], first["z_vals"])
+
+    adam = dataclasses.replace(cfg, track_iters=12)
+    T_adam, _ = dfslam.track(model, adam, scene.K, colour, depth, start, torch.Generator())
+    assert dfslam.pose_error(T_adam.double().numpy(), gt.double().numpy())[0] > 10 * trans_cm
+
+
+def test_levenberg_marquardt_refuses_a_step_that_raises_the_loss_and_stops_when_still(
+        tiny_model, spy):
+    """With no damping left to shrink a bad step, every refused one keeps the pose; a step
+    under lm_tol ends the frame."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
+    spy("lm_step", lambda J, r, damping: torch.tensor([0.0, 0, 0, 0.3, 0, 0]))  # 17 degrees
+    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=3)
+    T, loss = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
+    torch.testing.assert_close(T, start)
+
+    steps = spy("lm_step", lambda J, r, damping: torch.full((6,), 1e-6))
+    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=10, lm_tol=1e-5)
+    dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
+    assert len(steps) == 1
+
+
+def test_lm_step_solves_marquardts_damped_normal_equations():
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(50, 6, generator=g, dtype=torch.float64)
+    r = torch.randn(50, generator=g, dtype=torch.float64)
+    gauss_newton = torch.linalg.lstsq(J, -r[:, None]).solution[:, 0]
+    torch.testing.assert_close(dfslam.lm_step(J, r, 0.0), gauss_newton)
+    H = J.T @ J
+    step = dfslam.lm_step(J, r, 2.0)
+    torch.testing.assert_close((H + 2.0 * torch.diag(H.diagonal())) @ step, -J.T @ r)
+
+
+def test_the_tracker_is_adam_or_lm_and_lm_counts_its_own_iterations():
+    with pytest.raises(dfslam.InputError, match="tracker is 'adam' or 'lm'"):
+        dfslam.as_config({"tracker": "sgd"})
+    cfg = dfslam.as_config({"tracker": "lm", "lm_iters": 3, "track_iters": 12})
+    assert [dfslam.track_iters(cfg, n) for n in (1, 3, 4)] == [15, 15, 3]
+
+
 # ---- Sec. 3.3: mapping -----------------------------------------------------------------------
 def test_keyframes_take_five_bytes_a_pixel_and_round_trip_exactly():
     scene = dfslam.load_scene(TINY)
@@ -1408,6 +1566,76 @@ def slam_at_T0(calls):
         for _ in frames:
             yield dfslam.Step(T0, None, None, 0.0, 0.0)
     return loop
+
+
+def random_poses(rng, n):
+    """n random rigid motions (n, 4, 4), numpy."""
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.random(n, random_state=rng).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(n, 3))
+    return poses
+
+
+def test_the_final_trajectory_holds_the_refined_keyframes_and_carries_the_frames_between():
+    rng = np.random.default_rng(0)
+    tracked = random_poses(rng, 10)
+    refined = dict(zip((2, 6, 9), random_poses(rng, 3)))
+    final = dfslam.final_trajectory(tracked, refined)
+    for n in (2, 6, 9):
+        np.testing.assert_array_equal(final[n], refined[n])
+    np.testing.assert_array_equal(final[:2], tracked[:2])  # before any keyframe: as tracked
+    for n, anchor in ((3, 2), (5, 2), (7, 6), (8, 6)):
+        before = np.linalg.inv(tracked[anchor]) @ tracked[n]
+        after = np.linalg.inv(final[anchor]) @ final[n]
+        np.testing.assert_allclose(after, before, atol=1e-12)  # moved with its keyframe
+    unmoved = {n: tracked[n] for n in (2, 6, 9)}
+    np.testing.assert_allclose(dfslam.final_trajectory(tracked, unmoved), tracked, atol=1e-12)
+
+
+def test_each_mapping_reports_every_keyframes_pose_as_the_windows_left_it(tiny_model):
+    """On data/tiny's first 6 frames, joint refinement from the first window: the last Step
+    holds frames 0, 4 and 5, frame 4 moved by frame 5's window, and no other Step a dict."""
+    scene, cfg, model = tiny_model
+    model = copy.deepcopy(model)
+    cfg = dataclasses.replace(cfg, joint_after=0, map_iters=5, track_iters=3)
+    frames = [dfslam.read_frame(scene, i) for i in range(6)]
+    T0 = torch.tensor(scene.poses[0], dtype=torch.float32)
+    steps = list(dfslam.slam(model, cfg, scene.K, frames, T0, torch.Generator().manual_seed(0),
+                             n_frames=6, depth_scale=scene.depth_scale))
+    assert [s.keyframes is not None for s in steps] == [True, False, False, False, True, True]
+    assert list(steps[4].keyframes) == [0, 4]
+    last = steps[5].keyframes
+    assert list(last) == [0, 4, 5]
+    torch.testing.assert_close(last[5], steps[5].pose)
+    assert (last[4] - steps[4].pose).abs().max() > 1e-6  # refined since it was tracked
+
+
+def test_the_run_writes_the_tracked_poses_frame_by_frame_and_the_final_ones_at_the_end(
+        spy, tmp_path):
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "frames": 3, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    gt = torch.tensor(scene.poses[:3], dtype=torch.float32)
+    moved = gt[0].clone()
+    moved[:3, 3] += 0.01  # a later window moves keyframe 0 by 1 cm along each axis
+
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
+        yield dfslam.Step(gt[0], None, 0.1, 0.0, 0.0, {0: gt[0]})
+        written = (tmp_path / "traj_tracked.txt").read_text().splitlines()
+        assert len(written) == 1  # flushed before the next frame
+        yield dfslam.Step(gt[1], 0.1, None, 0.0, 0.0)
+        yield dfslam.Step(gt[2], 0.1, 0.1, 0.0, 0.0, {0: moved, 2: gt[2]})
+    spy("slam", loop)
+    metrics, _, est = dfslam.run(cfg, scene, str(tmp_path), log=quiet)
+
+    tracked = np.loadtxt(tmp_path / "traj_tracked.txt")[:, 1:4]
+    np.testing.assert_allclose(tracked, scene.poses[:3, :3, 3], atol=1e-6)
+    final = np.loadtxt(tmp_path / "traj_est.txt")[:, 1:4]
+    np.testing.assert_allclose(final[:2], scene.poses[:2, :3, 3] + 0.01, atol=1e-6)  # carried
+    np.testing.assert_allclose(final[2], scene.poses[2, :3, 3], atol=1e-6)  # its own keyframe
+    np.testing.assert_allclose(est[:, :3, 3], final, atol=1e-6)
+    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(0, abs=1e-4)
+    assert metrics["ate_rmse_cm"] > 0.1
 
 
 @pytest.mark.parametrize("poses", [True, False])
@@ -2225,16 +2453,48 @@ def test_the_tracking_figure_starts_where_the_run_would(tiny_model, spy):
     ids = list(range(10))
     est = scene.poses[ids].copy()
     est[4, :3, 3] += [0.02, -0.01, 0.03]  # motion that is not uniform
-    calls = spy("tracking_trace", lambda *args, **kwargs: None)
-    spy("draw_tracking", lambda *args: "drawn")
+    calls = spy("tracking_trace", lambda *args, **kwargs: "trace")
+    spy("join_traces", lambda a, b: (a, b))
+    drawn = spy("draw_tracking", lambda *args: "drawn")
     assert dfslam.figure_of_tracking(model, cfg, scene, ids, est, 5) == "drawn"
-    starts = calls[0]["starts"]
     previous = torch.tensor(est[4], dtype=torch.float32)
     before = torch.tensor(est[3], dtype=torch.float32)
-    guess, last = starts.values()
-    torch.testing.assert_close(guess, dfslam.const_velocity(previous, before))
-    torch.testing.assert_close(last, previous)
-    assert np.array_equal(calls[0]["gt"], scene.poses[5])
+    assert [c["cfg"].tracker for c in calls] == ["adam", "lm"]  # both trackers, alike
+    for c in calls:
+        guess, last = c["starts"].values()
+        torch.testing.assert_close(guess, dfslam.const_velocity(previous, before))
+        torch.testing.assert_close(last, previous)
+        assert np.array_equal(c["gt"], scene.poses[5])
+    adam, lm = calls
+    assert adam["iters"] == cfg.track_iters * 3 // 2
+    assert lm["iters"] == cfg.lm_iters + cfg.lm_iters // 2
+    budgets = list(drawn[0]["budgets"].values())
+    assert budgets == [cfg.track_iters - 1, cfg.lm_iters]  # Adam never evaluates its last step
+
+
+def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped(tiny_model):
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 2)
+    start = gt.clone()
+    start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
+    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=1.0)  # stops after its first step
+    a = dfslam.tracking_trace(model, cfg, scene.K, (colour, depth), {"Adam, a": start},
+                              gt.numpy(), iters=4, seed=5)
+    b = dfslam.tracking_trace(model, lm, scene.K, (colour, depth), {"Levenberg-Marquardt, a": start},
+                              gt.numpy(), iters=4, seed=5)
+    assert b.loss.shape == (1, 2)  # the start and one step
+    t = dfslam.join_traces(a, b)
+    assert t.starts == ("Adam, a", "Levenberg-Marquardt, a")
+    assert t.loss.shape == (2, 4) and np.isnan(t.loss[1, 2:]).all()
+    np.testing.assert_array_equal(t.trans_cm[1, :2], b.trans_cm[0])
+    fig = dfslam.draw_tracking(t, "t", {"Adam: 3": 3, "LM: 1": 1})
+    lines = fig.axes[1].get_lines()
+    drawn = [line for line in lines if line.get_label() in t.starts]
+    np.testing.assert_array_equal(drawn[0].get_ydata(), t.trans_cm[0])
+    np.testing.assert_array_equal(drawn[1].get_ydata(), t.trans_cm[1])
+    assert drawn[1].get_linestyle() == "--"
+    budgets = [line.get_xdata()[0] for line in lines if line.get_label().startswith(("Adam:", "LM:"))]
+    assert budgets == [3, 1]
 
 
 def test_the_rotation_error_is_the_angle_of_the_relative_rotation():
@@ -2411,9 +2671,10 @@ def test_slow_end_to_end_tiny_tracks_under_1cm_and_writes_its_outputs(tiny_run):
     steps = dfslam.read_steps(os.path.join(out, "steps.txt"))
     mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
     assert list(mapped) == list(range(0, 40, 4)) + [39]  # every 4th frame and the last
-    est = np.loadtxt(os.path.join(out, "traj_est.txt"))[:, 1:4]
-    gap = 100 * np.linalg.norm(est - scene.poses[:, :3, 3], axis=1)
+    tracked = np.loadtxt(os.path.join(out, "traj_tracked.txt"))[:, 1:4]
+    gap = 100 * np.linalg.norm(tracked - scene.poses[:, :3, 3], axis=1)
     assert np.allclose(steps["dist_cm"], gap, atol=1e-4)  # the printed |t - t_gt|
+    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(dfslam.ate(tracked, scene.poses[:, :3, 3])["ate_rmse_cm"], abs=1e-5)
     assert metrics["depth_l1_cm"] < 2
     assert metrics["psnr_db"] > 25
 
