@@ -2342,21 +2342,23 @@ def figure_of_ray(model, cfg, scene, ids, est, n):
 # ### Tracking one frame again (Eq. (11)-(12))
 #
 # A middle frame tracked again on the final map from two starts, to see what the velocity prior
-# is worth: Eq. (12)'s guess from the two previous estimates, and the previous pose itself. Each
-# iteration's loss and its pose's error against the ground truth; the rotation's error is the
-# angle of the relative rotation $R$, $\arccos((\mathrm{tr}\,R - 1)/2)$.
+# is worth: Eq. (12)'s guess from the two previous estimates, and the previous pose itself; and
+# by both trackers, Adam and Levenberg-Marquardt, to see which settles. After each step, the
+# loss and the pose's error against the ground truth; the rotation's error is the angle of the
+# relative rotation $R$, $\arccos((\mathrm{tr}\,R - 1)/2)$. A Levenberg-Marquardt step costs
+# more than an Adam iteration (a Jacobian of six columns), so the steps are not equal work.
 
 
 # %%
 class TrackTrace(NamedTuple):
-    """Tracking one frame again, from each start: per iteration (starts, iters) the loss of
+    """Tracking one frame again, from each start: after each step (starts, steps) the loss of
     Eq. (11) and the pose's error against the ground truth (nan without it)."""
     starts: tuple  # the starts' names
-    loss: np.ndarray  # (starts, iters)
-    trans_cm: np.ndarray  # (starts, iters)
-    rot_deg: np.ndarray  # (starts, iters)
-    kept: np.ndarray  # (starts,) the lowest-loss iteration: the pose track keeps
-    poses: np.ndarray  # (starts, iters, 4, 4)
+    loss: np.ndarray  # (starts, steps)
+    trans_cm: np.ndarray  # (starts, steps)
+    rot_deg: np.ndarray  # (starts, steps)
+    kept: np.ndarray  # (starts,) the lowest-loss step: the pose track keeps
+    poses: np.ndarray  # (starts, steps, 4, 4)
 
 
 def pose_error(T, gt):
