@@ -136,8 +136,8 @@ class Config:
     track_lr_rot: float = 0.002  # authors' lr_R 0.001 on a quaternion ~ 0.002 rad
     track_betas: tuple = (0.5, 0.999)  # authors: Adam betas for the pose
     track_outlier: float = 10.0  # authors: depth/SDF terms skip rays > 10 x median depth error
-    tracker: str = "adam"  # authors: Adam; "lm": Levenberg-Marquardt on the loss's residuals
-    lm_iters: int = 4  # ours: Levenberg-Marquardt steps a frame, each about 4 Adam steps' work
+    tracker: str = "lm"  # ours: Levenberg-Marquardt on the loss's residuals; "adam": authors'
+    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~3 Adam iterations' time
     lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a rejected step, /10 kept
     lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)

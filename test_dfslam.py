@@ -215,6 +215,7 @@ def test_loss_weights_are_the_authors_and_each_phase_uses_its_own(tiny_model, sp
         colour=5.0, depth=0.1, free_space=5.0, sdf_centre=2000.0, sdf_tail=10.0)
 
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     cfg = dataclasses.replace(
         cfg,
         track_iters=1,
@@ -262,6 +263,8 @@ DEFAULTS = [
     ("track_lr_trans", 0.002, "authors"),
     ("track_betas", (0.5, 0.999), "authors"),
     ("track_outlier", 10.0, "authors"),
+    ("tracker", "lm", "ours"),  # measured against the authors' Adam: README, Departures
+    ("lm_iters", 3, "ours"),
     ("map_iters_first", 1000, "authors"),
     ("map_window", 20, "authors"),  # their mapping_window_size; the paper names |W| only
     ("map_lr_grid", 0.02, "authors"),
@@ -932,6 +935,7 @@ def test_tracking_returns_the_lowest_loss_pose_seen_not_the_last(tiny_model, spy
     """The loss is made lowest at the third of five iterations: track returns that iteration's
     pose (re-projected on SE(3)) and loss, as the authors do."""
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, T = tiny_frame(scene, 3)
     real = dfslam.frame_loss
     factors = iter([1.0, 1.0, 0.01, 1.0, 1.0])
@@ -956,6 +960,7 @@ def test_tracking_recovers_a_displaced_pose_and_keeps_it_on_se3(tiny_model):
     """From 1.5 cm and 1.4 degrees off, 40 iterations on the frozen map come back closer; a
     start that is not a rotation (scaled by 1 %) comes back as one."""
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, gt = tiny_frame(scene, 0)
     start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
     cfg = dataclasses.replace(cfg, track_iters=40)
@@ -974,16 +979,20 @@ def test_tracking_draws_pixels_clear_of_its_border_and_the_border_scales(tiny_mo
     """The track_edge border (in input pixels, so halved with --downscale 2) is never drawn; a
     frame whose depth lies only in the border keeps its guess, untracked."""
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, T = tiny_frame(scene, 2)
     g = torch.Generator().manual_seed(0)
     calls = spy("frame_loss")
     edge = dataclasses.replace(cfg, track_edge=12, track_iters=3)
     dfslam.track(model, edge, scene.K, colour, depth, T, g)
-    u, v = torch.cat([c["uv"] for c in calls]).unbind(-1)
-    assert u.min() >= 12
-    assert u.max() < scene.W - 12
-    assert v.min() >= 12
-    assert v.max() < scene.H - 12
+    lm_calls = spy("linearise")
+    dfslam.track(model, dataclasses.replace(edge, tracker="lm"), scene.K, colour, depth, T, g)
+    for drawn in (calls, lm_calls):
+        u, v = torch.cat([c["uv"] for c in drawn]).unbind(-1)
+        assert u.min() >= 12
+        assert u.max() < scene.W - 12
+        assert v.min() >= 12
+        assert v.max() < scene.H - 12
 
     ring = torch.zeros_like(depth)
     ring[:10] = 1.5  # depth only within 10 px of the border
@@ -1015,6 +1024,7 @@ def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, spy)
     pose is T exp(xi) with |rho_k| = lr_trans and |phi_k| = lr_rot: in tracking and in mapping,
     where the window's first frame is held."""
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     cfg = dataclasses.replace(
         cfg,
         track_iters=2,
@@ -1158,7 +1168,7 @@ def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map
     for c in calls[1:]:  # the same pixels and samples every step
         assert torch.equal(c["uv"], first["uv"]) and torch.equal(c["z_vals"], first["z_vals"])
 
-    adam = dataclasses.replace(cfg, track_iters=12)
+    adam = dataclasses.replace(cfg, tracker="adam", track_iters=12)
     T_adam, _ = dfslam.track(model, adam, scene.K, colour, depth, start, torch.Generator())
     assert dfslam.pose_error(T_adam.double().numpy(), gt.double().numpy())[0] > 10 * trans_cm
 
@@ -1513,13 +1523,14 @@ def test_frames_without_a_tracked_velocity_prior_are_tracked_longer(spy):
         0: [10, 10, 10, 10, 10, 10],  # the paper
     }
     for warmup, expect in expected.items():
-        _, tracked, _ = fake_slam(spy, 7, track_iters=10, warmup_frames=warmup,
-                                  warmup_factor=5)
+        _, tracked, _ = fake_slam(spy, 7, tracker="adam", track_iters=10,
+                                  warmup_frames=warmup, warmup_factor=5)
         assert [c["iters"] for c in tracked] == expect
 
 
 def test_track_runs_exactly_the_iterations_it_is_given(tiny_model, spy):
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     calls = spy("frame_loss")
     colour, depth, T = tiny_frame(scene, 1)
     g = torch.Generator().manual_seed(0)
@@ -2266,6 +2277,7 @@ def test_the_ray_figure_is_eq_2_to_4_of_the_samples_training_draws(tiny_model):
 
 def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tracks(tiny_model):
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, gt = tiny_frame(scene, 2)
     start = gt.clone()
     start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
@@ -2474,6 +2486,7 @@ def test_the_tracking_figure_starts_where_the_run_would(tiny_model, spy):
 
 def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped(tiny_model):
     scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, gt = tiny_frame(scene, 2)
     start = gt.clone()
     start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
@@ -2734,8 +2747,8 @@ def test_traj_est_carries_each_frames_own_timestamp_with_a_stride(spy, tmp_path)
 
 
 def test_mapping_ms_an_iteration_counts_frame_0s_first_iterations():
-    cfg = dataclasses.replace(small_cfg(), map_iters_first=100, map_iters=10, track_iters=5,
-                              warmup_frames=1, warmup_factor=3)
+    cfg = dataclasses.replace(small_cfg(), map_iters_first=100, map_iters=10, tracker="adam",
+                              track_iters=5, warmup_frames=1, warmup_factor=3)
     eye = torch.eye(4)
     steps = [
         dfslam.Step(eye, None, 0.5, 0.0, 1.0),  # frame 0: 100 mapping iterations in 1 s
