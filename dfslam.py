@@ -798,10 +798,10 @@ def track_iters(cfg, n):
 
 
 # %% [markdown]
-# Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. Each iteration draws
-# $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with the tracking
-# weights, and takes an Adam step on the twist. The pose kept is the one with the lowest loss
-# seen, not the last, as in the authors' code.
+# Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. The authors' tracker
+# (`--tracker adam`): each iteration draws $R_t = 2000$ fresh pixels clear of the image border,
+# evaluates Eq. (11) with the tracking weights, and takes an Adam step on the twist. The pose
+# kept is the one with the lowest loss seen, not the last, as in the authors' code.
 
 
 # %%
@@ -863,12 +863,14 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 # and $\mu$ grows tenfold (towards small gradient steps), a kept one shrinks it. It has no
 # learning rate, and its steps are as long as the loss says, where Adam's are about its rate
 # whatever the gradient. It needs a loss that stays the same function between steps, so the
-# pixels and their samples are drawn once a frame.
+# pixels and their samples are drawn once a frame. It is the default here: on the harder
+# synthetic rooms its 3 steps track better than Adam's 10 iterations, in less time (README).
 #
 # The Jacobian $J$ is $6$ columns wide: one per component of the twist. Each residual depends on
 # the samples of one ray only, and each SDF residual on one sample only, so giving every sample
 # its own copy of the increment and back-propagating once per ray residual (colour's three,
-# depth's one) and once for all SDF residuals yields every row.
+# depth's one) and once for all SDF residuals yields every row. With the colour weights detached
+# (the authors'), colour's rows see the features only, as Adam's gradient does.
 
 
 # %%
