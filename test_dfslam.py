@@ -1134,14 +1134,14 @@ def test_the_jacobian_is_the_residuals_derivative_along_each_twist_axis(tiny_mod
 
 @pytest.fixture(scope="module")
 def frame0_map(tiny_model):
-    """tiny_model's map fitted 200 iterations more to frame 0 at its true pose (a few seconds):
+    """tiny_model's map fitted 100 iterations more to frame 0 at its true pose (a few seconds):
     a field whose loss has its minimum within a millimetre of that pose."""
     scene, cfg, model = tiny_model
     model = copy.deepcopy(model)
     colour, depth, T0 = tiny_frame(scene, 0)
     kf = dfslam.make_keyframe(colour, depth, T0, scene.depth_scale)
     gen = torch.Generator().manual_seed(0)
-    dfslam.map_window(model, cfg, scene.K, [kf], gen, iters=200, n_fixed=1)
+    dfslam.map_window(model, cfg, scene.K, [kf], gen, iters=100, n_fixed=1)
     return scene, cfg, model
 
 
@@ -1608,7 +1608,8 @@ def test_each_mapping_reports_every_keyframes_pose_as_the_windows_left_it(tiny_m
     holds frames 0, 4 and 5, frame 4 moved by frame 5's window, and no other Step a dict."""
     scene, cfg, model = tiny_model
     model = copy.deepcopy(model)
-    cfg = dataclasses.replace(cfg, joint_after=0, map_iters=5, track_iters=3)
+    cfg = dataclasses.replace(cfg, joint_after=0, map_iters=5, map_iters_first=10, lm_iters=1,
+                              warmup_frames=0)
     frames = [dfslam.read_frame(scene, i) for i in range(6)]
     T0 = torch.tensor(scene.poses[0], dtype=torch.float32)
     steps = list(dfslam.slam(model, cfg, scene.K, frames, T0, torch.Generator().manual_seed(0),
@@ -3070,17 +3071,18 @@ def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model, mon
 def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
     """Same seed: the lookup is bit-identical on any thread count (its split is fixed, a test
     above); the decoders' BLAS reductions are not, by 1 ulp, and 9 frames of optimisation
-    amplify that ulp to 4 um - 0.18 mm (measured: split 2 or 8, warm-up 0 or 3), not 0."""
+    amplify that ulp to 0.11 mm (Levenberg-Marquardt, the scene's settings; Adam: up to
+    0.16 mm), not 0. On a map too young to track (20 first iterations: 7 cm off), an ulp can
+    flip Levenberg-Marquardt's accept test, and the runs part by up to 1.3 cm (measured)."""
     before = torch.get_num_threads()
     traj = {}
     try:
         for threads in (1, 3):
             torch.set_num_threads(threads)
             out = tmp_path / str(threads)
-            assert dfslam.main(["--scene", TINY, "--frames", "9", "--map-iters-first", "20",
-                                "--warmup-frames", "0", "--device", "cpu",
-                                "--out", str(out)]) == 0
-            traj[threads] = np.loadtxt(out / "traj_est.txt")[:, 1:4]
+            assert dfslam.main(["--scene", TINY, "--frames", "9", "--warmup-frames", "0",
+                                "--device", "cpu", "--out", str(out)]) == 0
+            traj[threads] = np.loadtxt(out / "traj_tracked.txt")[:, 1:4]
     finally:
         torch.set_num_threads(before)
     assert np.abs(traj[1] - traj[3]).max() < 5e-4  # metres
