@@ -1009,7 +1009,9 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
             r_new = lin.residuals()
             loss_new = r_new.square().sum()
             if loss_new < loss:  # kept: towards Gauss-Newton
-                T, r, loss = T_new, r_new, loss_new
+                T = T_new
+                r = r_new
+                loss = loss_new
                 J = jacobian(lin)
                 damping = damping / 10
             else:  # refused: towards a short gradient step

@@ -1090,10 +1090,10 @@ def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model
     # Term by term: one weight at a time.
     for k, name in enumerate(dfslam.Losses._fields):
         only = dfslam.Losses(*[float(j == k) for j in range(5)])
-        one = dfslam.linearise(model, dataclasses.replace(cfg, track_weights=only), K, uv, T,
-                               z, rgb_m, depth_m)
-        assert one.residuals().square().sum().item() == pytest.approx(terms[k].item(),
-                                                                      rel=1e-5), name
+        just_k = dataclasses.replace(cfg, track_weights=only)
+        one = dfslam.linearise(model, just_k, K, uv, T, z, rgb_m, depth_m)
+        alone = one.residuals().square().sum().item()
+        assert alone == pytest.approx(terms[k].item(), rel=1e-5), name
 
 
 def central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h):
@@ -1155,22 +1155,25 @@ def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map
     lm = dataclasses.replace(cfg, tracker="lm", lm_iters=5)
     calls = spy("linearise")
     T, loss = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
-    trans_cm, rot_deg = dfslam.pose_error(T.double().numpy(), gt.double().numpy())
+    truth = gt.double().numpy()
+    trans_cm, rot_deg = dfslam.pose_error(T.double().numpy(), truth)
     assert trans_cm < 0.1
     assert rot_deg < 0.1
     assert is_rotation(T[:3, :3])
 
     assert 2 <= len(calls) <= 6  # the start, then one a step
     first = calls[0]
-    again = dfslam.linearise(model, lm, scene.K, first["uv"], T, first["z_vals"],
-                             first["rgb_m"], first["depth_m"])
+    fixed = [first[name] for name in ("uv", "T", "z_vals", "rgb_m", "depth_m")]
+    fixed[1] = T  # the pose returned
+    again = dfslam.linearise(model, lm, scene.K, *fixed)
     assert again.residuals().square().sum().item() == pytest.approx(loss, rel=1e-4)
     for c in calls[1:]:  # the same pixels and samples every step
         assert torch.equal(c["uv"], first["uv"]) and torch.equal(c["z_vals"], first["z_vals"])
 
     adam = dataclasses.replace(cfg, tracker="adam", track_iters=12)
     T_adam, _ = dfslam.track(model, adam, scene.K, colour, depth, start, torch.Generator())
-    assert dfslam.pose_error(T_adam.double().numpy(), gt.double().numpy())[0] > 10 * trans_cm
+    adam_cm, _ = dfslam.pose_error(T_adam.double().numpy(), truth)
+    assert adam_cm > 10 * trans_cm
 
 
 def test_levenberg_marquardt_refuses_a_step_that_raises_the_loss_and_stops_when_still(
@@ -2276,12 +2279,20 @@ def test_the_ray_figure_is_eq_2_to_4_of_the_samples_training_draws(tiny_model):
         assert np.array_equal(mine, theirs[0].numpy())
 
 
-def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tracks(tiny_model):
+def displaced_frame_2(tiny_model):
+    """Frame 2 of data/tiny with its true pose, and a start 1.5 cm from it; the Config with the
+    authors' Adam as the tracker."""
     scene, cfg, model = tiny_model
     cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, gt = tiny_frame(scene, 2)
     start = gt.clone()
     start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
+    return cfg, colour, depth, gt, start
+
+
+def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tracks(tiny_model):
+    scene, _, model = tiny_model
+    cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
     starts = {"a guess": start, "the truth": gt}
     trace = dfslam.tracking_trace(model, cfg, scene.K, (colour, depth), starts, gt.numpy(),
                                   iters=6, seed=5)
@@ -2486,16 +2497,14 @@ def test_the_tracking_figure_starts_where_the_run_would(tiny_model, spy):
 
 
 def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped(tiny_model):
-    scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
-    colour, depth, gt = tiny_frame(scene, 2)
-    start = gt.clone()
-    start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
+    scene, _, model = tiny_model
+    cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
     lm = dataclasses.replace(cfg, tracker="lm", lm_tol=1.0)  # stops after its first step
-    a = dfslam.tracking_trace(model, cfg, scene.K, (colour, depth), {"Adam, a": start},
-                              gt.numpy(), iters=4, seed=5)
-    b = dfslam.tracking_trace(model, lm, scene.K, (colour, depth), {"Levenberg-Marquardt, a": start},
-                              gt.numpy(), iters=4, seed=5)
+    frame = (colour, depth)
+    a_start = {"Adam, a": start}
+    b_start = {"Levenberg-Marquardt, a": start}
+    a = dfslam.tracking_trace(model, cfg, scene.K, frame, a_start, gt.numpy(), iters=4, seed=5)
+    b = dfslam.tracking_trace(model, lm, scene.K, frame, b_start, gt.numpy(), iters=4, seed=5)
     assert b.loss.shape == (1, 2)  # the start and one step
     t = dfslam.join_traces(a, b)
     assert t.starts == ("Adam, a", "Levenberg-Marquardt, a")
@@ -2507,8 +2516,8 @@ def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped
     np.testing.assert_array_equal(drawn[0].get_ydata(), t.trans_cm[0])
     np.testing.assert_array_equal(drawn[1].get_ydata(), t.trans_cm[1])
     assert drawn[1].get_linestyle() == "--"
-    budgets = [line.get_xdata()[0] for line in lines if line.get_label().startswith(("Adam:", "LM:"))]
-    assert budgets == [3, 1]
+    budgets = [line for line in lines if line.get_label().startswith(("Adam:", "LM:"))]
+    assert [line.get_xdata()[0] for line in budgets] == [3, 1]
 
 
 def test_the_rotation_error_is_the_angle_of_the_relative_rotation():
@@ -2688,7 +2697,8 @@ def test_slow_end_to_end_tiny_tracks_under_1cm_and_writes_its_outputs(tiny_run):
     tracked = np.loadtxt(os.path.join(out, "traj_tracked.txt"))[:, 1:4]
     gap = 100 * np.linalg.norm(tracked - scene.poses[:, :3, 3], axis=1)
     assert np.allclose(steps["dist_cm"], gap, atol=1e-4)  # the printed |t - t_gt|
-    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(dfslam.ate(tracked, scene.poses[:, :3, 3])["ate_rmse_cm"], abs=1e-5)
+    as_tracked = dfslam.ate(tracked, scene.poses[:, :3, 3])
+    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(as_tracked["ate_rmse_cm"], abs=1e-5)
     assert metrics["depth_l1_cm"] < 2
     assert metrics["psnr_db"] > 25
 
