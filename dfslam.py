@@ -224,15 +224,20 @@ def orthonormalize(T):
     return torch.cat([top, T[..., 3:, :]], -2)  # (..., 4, 4)
 
 
-def pixel_rays(uv, K, c2w):
-    """Rays through integer pixels uv (R, 2) of cameras c2w (R, 4, 4); |d_z| = 1 in the camera,
-    so a sample's z_val is its depth along the optical axis, like the sensor's."""
+def camera_directions(uv, K):
+    """Directions (R, 3) through pixels uv (R, 2, float) in the camera, scaled to d_z = 1."""
     fx, fy, cx, cy = K
     u = uv[:, 0]
     v = uv[:, 1]
     x = (u - cx) / fx
     y = (v - cy) / fy
-    d_cam = torch.stack([x, y, torch.ones_like(u)], -1)  # (R, 3)
+    return torch.stack([x, y, torch.ones_like(u)], -1)
+
+
+def pixel_rays(uv, K, c2w):
+    """Rays through integer pixels uv (R, 2) of cameras c2w (R, 4, 4); |d_z| = 1 in the camera,
+    so a sample's z_val is its depth along the optical axis, like the sensor's."""
+    d_cam = camera_directions(uv, K)  # (R, 3)
     rays_d = (c2w[:, :3, :3] @ d_cam[..., None])[..., 0]  # (R, 3)
     rays_o = c2w[:, :3, 3]  # (R, 3)
     return rays_o, rays_d
@@ -926,10 +931,7 @@ def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m):
     with the tracking weights and outlier rule -> Linearised. Each sample's point is moved by
     its own increment, p + rho + phi x p in the camera: exp(xi) p to first order, so the
     derivatives at zero are the exponential's."""
-    fx, fy, cx, cy = K
-    u = uv[:, 0].to(z_vals.dtype)
-    v = uv[:, 1].to(z_vals.dtype)
-    d_cam = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], -1)  # (R, 3)
+    d_cam = camera_directions(uv.to(z_vals.dtype), K)  # (R, 3)
     p = z_vals[..., None] * d_cam[:, None]  # camera coordinates of the samples (R, S, 3)
 
     rho = torch.zeros_like(p, requires_grad=True)
@@ -1025,8 +1027,9 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 
 
 def track_lm(model, cfg, K, colour, depth, T_init, gen, iters):
-    """Tracking as track, by Levenberg-Marquardt (lm_steps) -> the last pose (4, 4), the
-    lowest loss, and that loss, or (T_init, None) when no valid depth lies clear of the border."""
+    """Tracking as track, by Levenberg-Marquardt (lm_steps) -> the last kept pose (4, 4), whose
+    loss is the lowest seen, and that loss; (T_init, None) when no valid depth lies clear of the
+    border."""
     T = T_init
     loss = None
     for T, loss in lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
