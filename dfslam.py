@@ -140,6 +140,9 @@ class Config:
     lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~3 Adam iterations' time
     lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a rejected step, /10 kept
     lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
+    lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (trust region)
+    lm_max_rot: float = 0.0873  # ours: and to turn 0.0873 rad = 5 degrees
+    lm_keep_seen: float = 0.9  # ours: a step must keep this share of the start's seen rays in bound
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)
     map_every: int = 4  # paper: map every k-th frame (each mapped frame becomes a keyframe)
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
@@ -731,13 +734,17 @@ def total_loss(terms, weights):
     return sum(w * term for w, term in zip(weights, terms))  # Eq. (11)
 
 
+def inside_bound(x, bound):
+    """Which points x (P, 3) lie inside the bound (3, 2), faces included -> (P,)."""
+    return ((x >= bound[:, 0]) & (x <= bound[:, 1])).all(-1)
+
+
 def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier):
     """Which rays (R,) the terms see: `seen`, those with depth whose measured surface point lies
     inside the bound (3, 2), every term; `geo`, those of them whose depth error against the
     rendered depth (R,) is at most `outlier` x the median, the depth and SDF terms."""
     x = rays_o + depth_m[:, None] * rays_d  # measured surface points (R, 3)
-    inside = ((x >= bound[:, 0]) & (x <= bound[:, 1])).all(-1)
-    seen = (depth_m > 0) & inside  # (R,)
+    seen = (depth_m > 0) & inside_bound(x, bound)  # (R,)
 
     # The median over the seen rays, without boolean indexing (that would wait for the host).
     err = (depth_m - depth).abs()
@@ -800,6 +807,25 @@ def track_iters(cfg, n):
     if 1 <= n <= cfg.warmup_frames:
         return iters * cfg.warmup_factor
     return iters
+
+
+def untracked(bound, cfg, K, depth, T):
+    """Why a frame with depth (H, W) cannot be tracked from the guess T (4, 4), or "" when it
+    can: "no depth" clear of the border, or "out of bound": none of its measured surface
+    points lies inside the map's bound (3, 2), so no term of Eq. (11) sees the frame."""
+    H, W = depth.shape
+    e = cfg.track_edge // cfg.downscale
+    inner = depth[e:H - e, e:W - e]
+    v, u = torch.nonzero(inner > 0, as_tuple=True)  # the usable pixels (P,)
+    if not len(u):
+        return "no depth"
+
+    uv = torch.stack([u + e, v + e], -1).float()  # (P, 2) in the whole image
+    rays_o, rays_d = pixel_rays(uv, K, T.expand(len(uv), 4, 4))
+    x = rays_o + inner[v, u, None] * rays_d  # measured surface points (P, 3)
+    if not inside_bound(x, bound).any():
+        return "out of bound"
+    return ""
 
 
 # %% [markdown]
@@ -882,11 +908,16 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 class Linearised(NamedTuple):
     """Eq. (11)'s residuals at a pose, with what their Jacobian needs: per ray (R, 4), colour's
     three and depth's one; per sample (R, S), the SDF terms'; each sample's copy of the twist
-    increment (rho, phi), both (R, S, 3), from which they were computed."""
+    increment (rho, phi), both (R, S, 3), from which they were computed; the rays (R,) the
+    terms saw (`seen`, `geo`, as rays_seen's), and those whose measured surface point lies
+    inside the bound at this pose (`inside`)."""
     per_ray: torch.Tensor
     per_sample: torch.Tensor
     rho: torch.Tensor
     phi: torch.Tensor
+    seen: torch.Tensor
+    geo: torch.Tensor
+    inside: torch.Tensor
 
     def residuals(self):
         """All residuals, detached (R * (4 + S),), whose squares sum to Eq. (11)."""
@@ -926,11 +957,12 @@ def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_
 
 
 # %%
-def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m):
+def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
     """Eq. (11)'s residuals for pixels uv (R, 2) seen from T (4, 4), samples at z_vals (R, S),
     with the tracking weights and outlier rule -> Linearised. Each sample's point is moved by
     its own increment, p + rho + phi x p in the camera: exp(xi) p to first order, so the
-    derivatives at zero are the exponential's."""
+    derivatives at zero are the exponential's. masks, the rays (seen, geo) (R,) the terms see:
+    None, those rays_seen finds at T."""
     d_cam = camera_directions(uv.to(z_vals.dtype), K)  # (R, 3)
     p = z_vals[..., None] * d_cam[:, None]  # camera coordinates of the samples (R, S, 3)
 
@@ -946,12 +978,13 @@ def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m):
                                     volume_rendering=cfg.volume_rendering)
     rays_o = t.expand(len(uv), 3)
     rays_d = d_cam @ R.T
-    seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(),
-                          cfg.track_outlier)
+    inside, geo_here = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(),
+                                 cfg.track_outlier)
+    seen, geo = masks or (inside, geo_here)
     per_ray, per_sample = residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo,
                                     tr=cfg.tr, centre_band=cfg.centre_band,
                                     weights=cfg.track_weights)
-    return Linearised(per_ray, per_sample, rho, phi)
+    return Linearised(per_ray, per_sample, rho, phi, seen, geo, inside)
 
 
 def jacobian(lin):
@@ -970,17 +1003,39 @@ def jacobian(lin):
 
 # %%
 def lm_step(J, r, damping):
-    """Levenberg-Marquardt's step (6,) for Jacobian J (M, 6) and residuals r (M,)."""
+    """Levenberg-Marquardt's step (6,) for Jacobian J (M, 6) and residuals r (M,), or None when
+    the damped normal equations have no solution (no residual moves with the twist). A column
+    of zeros (a twist component nothing depends on) gets a floor on its damping and no step."""
     H = J.T @ J
-    A = H + damping * torch.diag(H.diagonal())
-    return -torch.linalg.solve(A, J.T @ r)
+    diagonal = H.diagonal()
+    floor = diagonal.max() * torch.finfo(H.dtype).eps
+    A = H + damping * torch.diag(diagonal.clamp(min=floor))
+    delta, info = torch.linalg.solve_ex(A, -J.T @ r)
+    if info.item() != 0 or not torch.isfinite(delta).all():
+        return None
+    return delta
 
 
+def shortened(delta, max_trans, max_rot):
+    """The step delta (6,) = (rho, phi), scaled down as a whole until it moves at most max_trans
+    (m) and turns at most max_rot (rad): a trust region, so no step leaps where the map was
+    never fitted."""
+    lengths = torch.stack([delta[:3].norm() / max_trans, delta[3:].norm() / max_rot])
+    return delta / lengths.max().clamp(min=1)
+
+
+# %%
 def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
     """Levenberg-Marquardt on track_pixels pixels drawn once, and their samples: yields the pose
     (4, 4) and its loss (), Eq. (11), at the start and after each of up to iters steps (a
     refused step keeps the pose), stopping once a step is under lm_tol; nothing when no valid
-    depth lies clear of the border."""
+    depth lies clear of the border, or no drawn ray is seen.
+
+    The loss stays one function of the pose for the whole frame: the rays its terms see, the
+    depth outliers and so every residual's scale are fixed at the start pose. A step is kept
+    only if it lowers that loss and keeps lm_keep_seen of those rays' surface points inside
+    the bound (a step may not win by looking away from the map); it is shortened to the trust
+    region (lm_max_trans, lm_max_rot) first, and refused when it cannot be solved."""
     H, W = depth.shape
     e = cfg.track_edge // cfg.downscale
     usable = depth > 0
@@ -998,23 +1053,37 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
     try:
         T = T_init
         lin = linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
+        masks = (lin.seen, lin.geo)  # fixed for the frame
+        n_seen = lin.seen.sum().item()
+        if not n_seen:
+            return
         r = lin.residuals()
-        J = jacobian(lin)
         loss = r.square().sum()
+        J = None
         yield T, loss
 
         damping = cfg.lm_damping
         for _ in range(iters):
+            if J is None:  # only for a step that will be taken: none after the last
+                J = jacobian(lin)
             delta = lm_step(J, r, damping)
+            if delta is None:  # nothing to solve for: a refused step
+                damping = damping * 10
+                yield T, loss
+                continue
+
+            delta = shortened(delta, cfg.lm_max_trans, cfg.lm_max_rot)
             T_new = orthonormalize(T @ se3_exp(delta))
-            lin = linearise(model, cfg, K, uv, T_new, z_vals, rgb_m, depth_m)
-            r_new = lin.residuals()
+            trial = linearise(model, cfg, K, uv, T_new, z_vals, rgb_m, depth_m, masks)
+            r_new = trial.residuals()
             loss_new = r_new.square().sum()
-            if loss_new < loss:  # kept: towards Gauss-Newton
+            kept_in_bound = (trial.inside & lin.seen).sum().item()
+            if loss_new < loss and kept_in_bound >= cfg.lm_keep_seen * n_seen:  # kept
                 T = T_new
+                lin = trial
                 r = r_new
                 loss = loss_new
-                J = jacobian(lin)
+                J = None
                 damping = damping / 10
             else:  # refused: towards a short gradient step
                 damping = damping * 10
@@ -1026,6 +1095,7 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         model.requires_grad_(True)
 
 
+# %%
 def track_lm(model, cfg, K, colour, depth, T_init, gen, iters):
     """Tracking as track, by Levenberg-Marquardt (lm_steps) -> the last kept pose (4, 4), whose
     loss is the lowest seen, and that loss; (T_init, None) when no valid depth lies clear of the
@@ -1257,29 +1327,38 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
 # %%
 class Step(NamedTuple):
     """What the loop reports for a frame: its pose (4, 4), the tracking and mapping losses
-    (None: not run), the seconds each took, and after a mapping every keyframe's pose as the
-    windows have refined it so far, {frame number: (4, 4)} (None: not mapped)."""
+    (None: not run), the seconds each took, after a mapping every keyframe's pose as the
+    windows have refined it so far, {frame number: (4, 4)} (None: not mapped), and why the
+    frame was not tracked (untracked's reason; "" when it was, or for frame 0)."""
     pose: torch.Tensor
     track_loss: float
     map_loss: float
     track_s: float
     map_s: float
     keyframes: dict = None
+    untracked: str = ""
 
 
 def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
     """Track every frame (colour (H, W, 3), depth (H, W) from `frames`) from its constant-
     velocity guess, and map every map_every-th (and the last) over a co-visible window, keeping
-    it as a keyframe. Frame 0 takes pose T0, the map's origin. Yields a Step a frame."""
+    it as a keyframe. Frame 0 takes pose T0, the map's origin. A frame that cannot be tracked
+    (untracked) keeps its guess, and the next starts there, without Eq. (12)'s velocity: it
+    rests on two poses, and one was not tracked. Yields a Step a frame."""
     poses = []
     keyframes = []
+    why = ""
     for n, (colour, depth) in enumerate(frames):
         t0 = time.perf_counter()
         T = T0
         track_loss = None
         if n > 0:
-            T, track_loss = track(model, cfg, K, colour, depth, initial_pose(poses), gen,
-                                  track_iters(cfg, n))
+            T = initial_pose(poses[-1:] if why else poses)  # why: the last frame's
+            why = untracked(model.geo.bound, cfg, K, depth, T)
+        if n > 0 and not why:
+            T, track_loss = track(model, cfg, K, colour, depth, T, gen, track_iters(cfg, n))
+            if track_loss is None:  # none of the drawn rays was seen
+                why = "out of bound"
 
         t1 = time.perf_counter()
         map_loss = None
@@ -1291,7 +1370,7 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
             refined = {kf.n: kf.c2w for kf in keyframes}
 
         poses.append(T)
-        yield Step(T, track_loss, map_loss, t1 - t0, time.perf_counter() - t1, refined)
+        yield Step(T, track_loss, map_loss, t1 - t0, time.perf_counter() - t1, refined, why)
 
 
 # %% [markdown]
@@ -2467,7 +2546,7 @@ def draw_tracking(t, title, budgets):
 def figure_of_tracking(model, cfg, scene, ids, est, n):
     """Frame ids[n] tracked again on the final map by Adam and by Levenberg-Marquardt, each
     from Eq. (12)'s guess and from the previous pose, for 1.5 x its budget in the run's
-    settings; None before the third frame."""
+    settings; None before the third frame, or for a frame that cannot be tracked (untracked)."""
     if n < 2:
         return None
 
@@ -2475,6 +2554,8 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
     frame = [t.to(dev) for t in read_frame(scene, ids[n])]
     previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
     before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
+    if untracked(model.geo.bound, cfg, scene.K, frame[1], previous):
+        return None
 
     starts = {
         "constant velocity, Eq. (12)": const_velocity(previous, before),
@@ -2808,11 +2889,20 @@ def clock(seconds):
 
 def frame_line(n, n_frames, step, dist_cm, left_s):
     """The line printed for frame n (0-based), with the time the run has left (s)."""
-    untracked = "no depth" if n else "-"  # frame 0 is not tracked: it is the origin
-    track = show_loss(step.track_loss, untracked)
+    track = show_loss(step.track_loss, step.untracked or "-")  # frame 0: the origin, "-"
     return (f"frame {n + 1:4d}/{n_frames}  track {track:>8} ({1e3 * step.track_s:4.0f} ms)"
             f"  map {show_loss(step.map_loss):>7} ({1e3 * step.map_s:5.0f} ms)"
             f"  |t - t_gt| {dist_cm:5.2f} cm  {clock(left_s):>7} left")
+
+
+# %%
+def out_of_bound_warning(n, bound):
+    """What run says, once, when frame n (0-based) sees nothing inside the bound (3, 2)."""
+    box = np.asarray(bound).round(3).tolist()
+    return (f"warning: frame {n + 1} sees no surface inside the bound {box}: it keeps its "
+            f"guess, as will every frame that looks outside it. The bound is scene.json's "
+            f"'bound', or without one the box around frame 0's depth (--bound-margin): set "
+            f"one that holds the whole scene")
 
 
 def write_traj(path, scene, ids, poses):
@@ -2882,6 +2972,7 @@ def run(cfg, scene, out_dir, log=print):
     tracked = []
     done = []
     keyframes = {}
+    warned = False
     start = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
     traj = open(os.path.join(out_dir, "traj_tracked.txt"), "w")
@@ -2904,6 +2995,9 @@ def run(cfg, scene, out_dir, log=print):
             # The time left, at the mean pace so far (frame 0's long first mapping included).
             pace = (time.perf_counter() - start) / (n + 1)
             log(frame_line(n, len(ids), step, dist, pace * (len(ids) - n - 1)))
+            if step.untracked == "out of bound" and not warned:  # once a run
+                log(out_of_bound_warning(n, scene.bound))
+                warned = True
 
     tracked = np.stack(tracked)
     refined = {n: T.cpu().double().numpy() for n, T in keyframes.items()}

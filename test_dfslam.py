@@ -17,6 +17,7 @@ import os
 import re
 import shutil
 import sys
+import types
 
 import imageio.v3 as iio
 import numpy as np
@@ -265,6 +266,11 @@ DEFAULTS = [
     ("track_outlier", 10.0, "authors"),
     ("tracker", "lm", "ours"),  # measured against the authors' Adam: README, Departures
     ("lm_iters", 3, "ours"),
+    ("lm_damping", 1e-3, "ours"),
+    ("lm_tol", 1e-5, "ours"),
+    ("lm_max_trans", 0.05, "ours"),
+    ("lm_max_rot", 0.0873, "ours"),  # 5 degrees
+    ("lm_keep_seen", 0.9, "ours"),
     ("map_iters_first", 1000, "authors"),
     ("map_window", 20, "authors"),  # their mapping_window_size; the paper names |W| only
     ("map_lr_grid", 0.02, "authors"),
@@ -1155,6 +1161,7 @@ def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map
     lm = dataclasses.replace(cfg, tracker="lm", lm_iters=5)
     calls = spy("linearise")
     T, loss = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
+    calls = list(calls)  # the tracker's calls, not this test's below
     truth = gt.double().numpy()
     trans_cm, rot_deg = dfslam.pose_error(T.double().numpy(), truth)
     assert trans_cm < 0.1
@@ -1164,11 +1171,14 @@ def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map
     assert 2 <= len(calls) <= 6  # the start, then one a step
     first = calls[0]
     fixed = [first[name] for name in ("uv", "T", "z_vals", "rgb_m", "depth_m")]
+    at_start = dfslam.linearise(model, lm, scene.K, *fixed)
+    masks = (at_start.seen, at_start.geo)  # the rays the start pose saw
     fixed[1] = T  # the pose returned
-    again = dfslam.linearise(model, lm, scene.K, *fixed)
+    again = dfslam.linearise(model, lm, scene.K, *fixed, masks)
     assert again.residuals().square().sum().item() == pytest.approx(loss, rel=1e-4)
-    for c in calls[1:]:  # the same pixels and samples every step
+    for c in calls[1:]:  # the same pixels, samples and rays every step
         assert torch.equal(c["uv"], first["uv"]) and torch.equal(c["z_vals"], first["z_vals"])
+        assert all(torch.equal(a, b) for a, b in zip(c["masks"], masks))
 
     adam = dataclasses.replace(cfg, tracker="adam", track_iters=12)
     T_adam, _ = dfslam.track(model, adam, scene.K, colour, depth, start, torch.Generator())
@@ -1203,6 +1213,101 @@ def test_lm_step_solves_marquardts_damped_normal_equations():
     H = J.T @ J
     step = dfslam.lm_step(J, r, 2.0)
     torch.testing.assert_close((H + 2.0 * torch.diag(H.diagonal())) @ step, -J.T @ r)
+
+
+def test_lm_step_refuses_what_it_cannot_solve_and_leaves_a_dead_component_still():
+    """No residual moves with the twist (no ray seen): None, not an exception, at any damping.
+    A column of zeros (a component nothing depends on): no step along it, the rest solved."""
+    r = torch.ones(50, dtype=torch.float64)
+    for damping in (0.0, 1e-3, 10.0):
+        assert dfslam.lm_step(torch.zeros(50, 6, dtype=torch.float64), r, damping) is None
+
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(50, 6, generator=g, dtype=torch.float64)
+    r = torch.randn(50, generator=g, dtype=torch.float64)
+    J[:, 2] = 0
+    step = dfslam.lm_step(J, r, 1e-3)
+    assert step[2] == 0
+    live = [0, 1, 3, 4, 5]
+    H = J[:, live].T @ J[:, live]
+    expected = torch.linalg.solve(H + 1e-3 * torch.diag(H.diagonal()), -J[:, live].T @ r)
+    torch.testing.assert_close(step[live], expected)
+
+
+def test_a_step_past_the_trust_region_is_shortened_as_a_whole():
+    short = torch.tensor([0.01, 0.0, 0.0, 0.0, 0.02, 0.0])
+    assert torch.equal(dfslam.shortened(short, 0.05, 0.0873), short)  # inside: as it is
+    long = torch.tensor([0.3, 0.0, -0.4, 0.0, 0.02, 0.0])  # 50 cm, 1.1 degrees
+    step = dfslam.shortened(long, 0.05, 0.0873)
+    assert step[:3].norm().item() == pytest.approx(0.05)
+    torch.testing.assert_close(step / step.norm(), long / long.norm())  # the same direction
+    turn = torch.tensor([0.0, 0.01, 0.0, 0.0, 0.0, 0.5])  # 29 degrees
+    assert dfslam.shortened(turn, 0.05, 0.0873)[3:].norm().item() == pytest.approx(0.0873)
+
+
+def test_levenberg_marquardt_keeps_no_step_that_looks_away_from_the_map(tiny_model, spy):
+    """A step kept must leave lm_keep_seen of the start's seen rays inside the bound: asking
+    for more than all of them refuses every step, and a step past the trust region is taken
+    shortened to it."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
+    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=3)
+    moved, _ = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
+    assert not torch.equal(moved, start)
+    never = dataclasses.replace(lm, lm_keep_seen=1.01)
+    T, loss = dfslam.track(model, never, scene.K, colour, depth, start, torch.Generator())
+    torch.testing.assert_close(T, start)
+
+    leap = torch.tensor([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])  # 2 m forward
+    spy("lm_step", lambda J, r, damping: leap)
+    trials = spy("linearise")
+    dfslam.track(model, dataclasses.replace(lm, lm_iters=1), scene.K, colour, depth, start,
+                 torch.Generator())
+    moved_by = (trials[1]["T"][:3, 3] - start[:3, 3]).norm().item()  # the trial pose's move
+    assert moved_by == pytest.approx(lm.lm_max_trans, rel=1e-3)
+
+
+def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(tiny_model):
+    """untracked names why a frame cannot be tracked; both trackers then return the guess
+    without a loss rather than raise; its line says so."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 2)
+    bound = model.geo.bound
+    assert dfslam.untracked(bound, cfg, scene.K, depth, gt) == ""
+    assert dfslam.untracked(bound, cfg, scene.K, torch.zeros_like(depth), gt) == "no depth"
+    away = gt.clone()
+    away[:3, 3] += torch.tensor([10.0, 0.0, 0.0])  # 10 m aside: every surface point outside
+    assert dfslam.untracked(bound, cfg, scene.K, depth, away) == "out of bound"
+
+    for tracker in ("lm", "adam"):
+        c = dataclasses.replace(cfg, tracker=tracker)
+        T, loss = dfslam.track(model, c, scene.K, colour, depth, away, torch.Generator())
+        assert loss is None or tracker == "adam"  # Adam's loss there is 0: nothing is seen
+        torch.testing.assert_close(T, away)
+
+    step = dfslam.Step(away, None, None, 0.001, 0.0, None, "out of bound")
+    assert "track out of bound" in dfslam.frame_line(2, 40, step, 10.0, 60)
+
+
+def test_a_run_whose_frames_see_nothing_warns_once_naming_the_bound(tmp_path):
+    """A bound beside frame 0's camera that holds no surface (data/tiny): the run ends, every
+    tracked frame keeps its guess with 'out of bound' on its line, and one warning names the
+    bound."""
+    scene = dfslam.load_scene(TINY)
+    scene = scene._replace(bound=np.array([[-1.0, -0.8], [-0.1, 0.1], [1.15, 1.35]]))
+    cfg = small_cfg(device="cpu", frames=4, map_iters_first=5, map_iters=2, track_edge=4,
+                    track_pixels=100, map_pixels=200)
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    lines = []
+    metrics, _, est = dfslam.run(cfg, scene, str(tmp_path), log=lines.append)
+    warnings = [line for line in lines if line.startswith("warning")]
+    assert len(warnings) == 1
+    assert "[[-1.0, -0.8], [-0.1, 0.1], [1.15, 1.35]]" in warnings[0]
+    frames = [line for line in lines if line.startswith("frame")]
+    assert all("track out of bound" in line for line in frames[1:])
+    for n in range(2, 4):  # each keeps its constant-velocity guess: frame 0's pose
+        np.testing.assert_allclose(est[n], est[0], atol=1e-6)
 
 
 def test_the_tracker_is_adam_or_lm_and_lm_counts_its_own_iterations():
@@ -1481,6 +1586,13 @@ def test_every_window_frame_draws_its_share_of_rays_with_depth_however_sparse_it
 
 
 # ---- The SLAM loop (paper Sec. 3.3) ----------------------------------------------------------
+def boundless_map():
+    """What slam reads of a map whose tracking and mapping a test replaces: a bound that holds
+    every frame."""
+    everywhere = torch.tensor([[-1e3, 1e3]] * 3)
+    return types.SimpleNamespace(geo=types.SimpleNamespace(bound=everywhere))
+
+
 def fake_slam(spy, n, truth=None, **changes):
     """dfslam.slam over n blank frames, tracking replaced by 'return the true pose' (or the
     guess) and mapping by 'keep the pose' -> the calls of each."""
@@ -1495,9 +1607,9 @@ def fake_slam(spy, n, truth=None, **changes):
     mapped = spy("map_keyframe", map_keyframe)
     frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * n
     T0 = torch.eye(4) if truth is None else truth[0]
-    cfg = small_cfg(**changes)
-    steps = dfslam.slam(None, cfg, (8.0, 8.0, 3.5, 3.5), frames, T0, None, n_frames=n,
-                        depth_scale=1000.0)
+    cfg = small_cfg(track_edge=0, **changes)
+    steps = dfslam.slam(boundless_map(), cfg, (8.0, 8.0, 3.5, 3.5), frames, T0, None,
+                        n_frames=n, depth_scale=1000.0)
     return list(steps), tracked, mapped
 
 
@@ -1515,6 +1627,33 @@ def test_the_loop_initialises_each_frame_by_constant_velocity(spy):
     for k in range(2, 6):
         torch.testing.assert_close(starts[k - 1], truth[k], atol=1e-5, rtol=0)
     assert [s.pose for s in steps][1:] == truth[1:]
+
+
+def test_after_a_frame_it_could_not_track_the_loop_starts_without_a_velocity(spy):
+    """Uniform motion, frame 3 without depth: it keeps Eq. (12)'s guess; frame 4 starts there,
+    not a velocity further (that velocity rests on a pose not tracked); frame 5 has two
+    poses again."""
+    A = rodrigues(torch.tensor([0.02, -0.01, 0.015, 0.01, 0.02, -0.015], dtype=torch.float64))
+    truth = [torch.eye(4, dtype=torch.float64)]
+    for _ in range(5):
+        truth.append(truth[-1] @ A)
+    truth = [T.float() for T in truth]
+    tracked_frames = iter([1, 2, 4, 5])
+
+    def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
+        return truth[next(tracked_frames)], 0.0
+    calls = spy("track", track)
+    spy("map_keyframe", lambda model, cfg, K, keyframes, frame, gen: (frame.c2w, 0.0))
+    full = (torch.zeros(8, 8, 3), torch.ones(8, 8))
+    blank = (torch.zeros(8, 8, 3), torch.zeros(8, 8))
+    frames = [full, full, full, blank, full, full]
+    steps = list(dfslam.slam(boundless_map(), small_cfg(track_edge=0), (8.0, 8.0, 3.5, 3.5),
+                             frames, truth[0], None, n_frames=6, depth_scale=1000.0))
+    assert steps[3].untracked == "no depth"
+    torch.testing.assert_close(steps[3].pose, truth[3], atol=1e-5, rtol=0)  # its guess
+    starts = [c["T_init"] for c in calls]  # frames 1, 2, 4, 5
+    torch.testing.assert_close(starts[2], steps[3].pose)  # frame 4: from frame 3, no velocity
+    torch.testing.assert_close(starts[3], truth[5], atol=1e-5, rtol=0)  # frame 5: Eq. (12)
 
 
 def test_frames_without_a_tracked_velocity_prior_are_tracked_longer(spy):
@@ -1564,12 +1703,14 @@ def test_a_frame_without_depth_is_not_mapped_and_the_loop_goes_on(spy):
     mapped = spy("map_keyframe", map_keyframe)
     blank = (torch.zeros(8, 8, 3), torch.zeros(8, 8))
     frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 4 + [blank]
-    steps = list(dfslam.slam(None, small_cfg(map_every=4), (8.0, 8.0, 3.5, 3.5), frames,
+    cfg = small_cfg(map_every=4, track_edge=0)
+    steps = list(dfslam.slam(boundless_map(), cfg, (8.0, 8.0, 3.5, 3.5), frames,
                              torch.eye(4), None, n_frames=5, depth_scale=1000.0))
     assert len(steps) == 5
     assert len(mapped) == 1  # frame 4 (the last) has no depth
     assert steps[4].track_loss is None
     assert steps[4].map_loss is None
+    assert steps[4].untracked == "no depth"
 
 
 def slam_at_T0(calls):
