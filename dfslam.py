@@ -111,7 +111,7 @@ class Config:
     coeff_init_g: float = 0.05  # authors: constant initial geometry coefficients
     coeff_init_a: float = 1.0  # authors: constant initial appearance coefficients
     geo_hidden: int = 64  # paper: one hidden layer of 64; 0 = the authors' linear 18 -> 1
-    color_hidden: int = 128  # paper: two layers of 128 (authors: GELU, sigmoid)
+    color_hidden: int = 128  # paper: "two-layer, 128 channels": 18 -> 128 -> 3 (authors')
     shared_grids: bool = False  # ablation (paper Table 6): one grid set (geometry's) for both
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
     tr: float = 0.06  # paper: truncation distance (m); the decoder's SDF is in units of tr
@@ -143,6 +143,7 @@ class Config:
     lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (trust region)
     lm_max_rot: float = 0.0873  # ours: and to turn 0.0873 rad = 5 degrees
     lm_keep_seen: float = 0.9  # ours: a step must keep this share of the start's seen rays in bound
+    lm_fresh_pixels: bool = False  # ours: new pixels and samples for each step, as Adam's
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)
     map_every: int = 4  # paper: map every k-th frame (each mapped frame becomes a keyframe)
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
@@ -362,8 +363,10 @@ def dct_atoms(channels, reso):
 # %% [markdown]
 # ### Tiling: what keeps the model's size fixed
 #
-# A basis level is not stretched over the room; it is tiled. Level $l$ repeats every $p_l$ metres,
-# and a point reads it at its position inside its tile,
+# The paper does not describe this step: it is the authors' code, taken from Factor Fields (the
+# paper cites it for the resolutions only). A basis level is not stretched over the room; it is
+# tiled. Level $l$ repeats every $p_l$ metres, and a point reads it at its position inside its
+# tile, counted from $x_{min}$, the bound's lower corner (its smallest x, y and z):
 #
 # $$
 # b^l(x) = B^l\left(\frac{(x - x_{min}) \;\mathrm{mod}\; p_l}{p_l}\right)
@@ -445,7 +448,12 @@ class FactorGrids(nn.Module):
 # $tr = 6$ cm or more in front of a surface, $s = 0$ on it, $s < 0$ behind it. Eq. (2)'s
 # $\beta = 10$ only makes sense on that scale, and Eq. (9)-(10) then compare $s$ with 1 and
 # $s\,tr$ with a distance in metres. The colour decoder $\mathrm{MLP}_a$ (18 $\to$ 128 $\to$ 3,
-# GELU, sigmoid) is used by Eq. (6).
+# GELU, sigmoid) is used by Eq. (6). The paper's "two-layer MLP with 128 channels" is read as two
+# linear layers with one hidden layer of 128 between them. The evidence is the authors' code,
+# which builds exactly that (`MLPRender_Fea` with two layers: 18 $\to$ 128, GELU, 128 $\to$ 3
+# without a bias, sigmoid). The paper alone would not settle it: its "single-layer MLP with 64
+# channels in the hidden layer" for geometry counts hidden layers, and counted that way
+# "two-layer" would mean two hidden layers of 128.
 
 
 # %%
@@ -524,10 +532,11 @@ class SceneModel(nn.Module):
 #
 # The paper calls $\sigma$ a volume density, but Eq. (2) makes it an opacity: the chance, between 0
 # and $1 - e^{-\beta}$, that the ray ends at sample $i$, with no spacing between samples in it
-# (NeRF's $1 - e^{-\sigma \delta}$ needs one; this does not). Eq. (3)'s weights are products of
-# opacities, so they are never negative and sum to at most 1. With $\beta = 10$ the opacity is
-# almost 1 once $s < 0$ and almost 0 for $s > 0.5$: the weight gathers where $s$ crosses zero, and
-# Eq. (4) turns that into a depth. The product runs over samples sorted by depth.
+# (NeRF's $1 - e^{-\sigma \delta}$ needs one; this does not). Eq. (3)'s weight is one opacity times
+# the transmittances $1 - \sigma_j$ of the samples before it, so it is never negative, and the
+# weights telescope: $\sum_i w_i = 1 - \prod_i (1 - \sigma_i) \le 1$. With $\beta = 10$ the opacity
+# is almost 1 once $s < 0$ and almost 0 for $s > 0.5$: the weight gathers where $s$ crosses zero,
+# and Eq. (4) turns that into a depth. The product runs over samples sorted by depth.
 
 
 # %%
@@ -568,11 +577,12 @@ def render_depth(weights, z_vals):
 #
 # Volume rendering decodes a colour at each of a ray's $N$ samples and blends the colours; DF-SLAM
 # blends the samples' appearance features with the same weights and decodes once a ray, $N$ times
-# fewer runs of the colour decoder. The two agree only for a linear decoder (a test shows it); with
-# the GELU inside $\mathrm{MLP}_a$ they differ, and the paper's Table 8 finds the integrated
-# feature decodes as well (`--volume-rendering true` runs the other). As in the authors' code, the
-# colour loss does not reach the weights ($w$ is detached in Eq. (5)), so colour cannot bend the
-# geometry.
+# fewer runs of the colour decoder. The two agree only when $\mathrm{MLP}_a$ is linear, without
+# its GELU and without its output sigmoid (a test shows it); the real decoder has both, so they
+# differ. The paper's Fig. 8 shows the integrated feature rendering colour as well, 60 % faster
+# (its Tables 6-8 give the ablation's mapping and tracking); `--volume-rendering true` runs the
+# other. As in the authors' code, the colour loss does not reach the weights ($w$ is detached in
+# Eq. (5)), so colour cannot bend the geometry.
 
 
 # %%
@@ -591,8 +601,8 @@ def render_rays(model, rays_o, rays_d, z_vals, *, beta, detach_color_weights,
 
 
 def render_points(model, x, z_vals, *, beta, detach_color_weights, volume_rendering=False):
-    """render_rays from the samples' world points x (R, S, 3) at depths z_vals (R, S): the
-    Levenberg-Marquardt tracker differentiates each residual with respect to these points."""
+    """render_rays from the samples' world points x (R, S, 3) at depths z_vals (R, S), for a
+    caller that places the points itself."""
     sdf, f_a = model.sdf_and_features(x.reshape(-1, 3))
     sdf = sdf.view(z_vals.shape)  # (R, S)
     f_a = f_a.view(*z_vals.shape, -1)  # (R, S, C)
@@ -667,8 +677,21 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
 #
 # With $s$ in units of $tr$, Eq. (9)'s target $tr$ is $s = 1$ and Eq. (10)'s residual is
 # $s\,tr + z_i - D(r)$ in metres. Samples more than $tr$ behind the measured surface get no SDF
-# loss: one depth reading says nothing of what lies behind it. Each SDF term is a mean over a
-# ray's samples, then over the rays, as the paper writes it.
+# loss: one depth reading says nothing of what lies behind it.
+#
+# What the code averages (`ray_mean`): each SDF term is a mean over a ray's samples in its band,
+# then over the rays, as the paper writes it (the authors take one flat mean over all the batch's
+# samples). Two departures from the formulas, both forced by the split into bands: Eq. (10) is
+# two terms, the centre band and the tail, each with its own weight (the authors', "following
+# ESLAM"), so each takes its own per-ray mean where the paper has one over $P^t_r$; and each term
+# divides by the rays that have a sample in its band, not by $|R_{vd}|$, so that a ray with no
+# sample there (a centre band of $\pm 0.4\,tr$ can miss a ray's jittered samples) does not dilute
+# the rest.
+#
+# Units, for reading `Config`'s weights: Eq. (9)'s $(s - 1)^2$ has none (the paper's
+# $(s - tr)^2 / tr^2$), Eq. (10)'s residual is in metres, so its square is at most about
+# $tr^2 = 0.0036\,\mathrm{m}^2$. That is why $\lambda_{sdf} = 5000$ against $\lambda_{fs} = 10$: the
+# two weights are not comparable as numbers.
 
 
 # %%
@@ -798,17 +821,6 @@ def initial_pose(poses):
     return const_velocity(poses[-1], poses[-2])
 
 
-def track_iters(cfg, n):
-    """Tracking iterations of frame n (lm_iters with tracker = "lm"). Eq. (12) needs two earlier
-    poses, so frame 1 starts from frame 0's pose, and Adam's steps of about lr each cannot
-    cover a 2-3 cm move in track_iters: until the velocity prior rests on tracked motion,
-    frames get warmup_factor x more."""
-    iters = cfg.lm_iters if cfg.tracker == "lm" else cfg.track_iters
-    if 1 <= n <= cfg.warmup_frames:
-        return iters * cfg.warmup_factor
-    return iters
-
-
 def untracked(bound, cfg, K, depth, T):
     """Why a frame with depth (H, W) cannot be tracked from the guess T (4, 4), or "" when it
     can: "no depth" clear of the border, or "out of bound": none of its measured surface
@@ -882,26 +894,47 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 #
 # Every term of Eq. (7)-(10) is a mean of squared residuals, so Eq. (11) is a weighted sum of
 # squares, $\mathcal{L}(\xi) = \sum_k r_k(\xi)^2$, with each residual scaled by
-# $\sqrt{\lambda / n}$ for its term's weight $\lambda$ and count $n$. Such a loss has its own
-# optimiser, the one DVO-SLAM and KinectFusion track with: linearise
-# $r(\xi + \delta) \approx r + J\delta$ and solve
+# $\sqrt{\lambda / n}$ for its term's weight $\lambda$ and count $n$. Sums of squares have their
+# own optimisers, the Gauss-Newton family that dense RGB-D trackers use: KinectFusion's ICP
+# (Newcombe et al., ISMAR 2011) on point-to-plane distances, DVO-SLAM (Kerl et al., IROS 2013) on
+# photometric and depth residuals. Here it is Levenberg-Marquardt on Eq. (11) itself. The pose is
+# never updated additively: each step composes $\mathbf{T} \leftarrow \mathbf{T}\exp(\delta^\wedge)$
+# and the next is linearised afresh at $\delta = 0$, where
+# $r(\mathbf{T}\exp(\delta^\wedge)) \approx r(\mathbf{T}) + J\delta$ and $\delta$ solves
 #
 # $$
 # \left(J^\top J + \mu \, \mathrm{diag}(J^\top J)\right) \delta = -J^\top r
 # $$
 #
-# for the step. With $\mu \to 0$ it is Gauss-Newton's; a step that raises the loss is refused
-# and $\mu$ grows tenfold (towards small gradient steps), a kept one shrinks it. It has no
-# learning rate, and its steps are as long as the loss says, where Adam's are about its rate
-# whatever the gradient. It needs a loss that stays the same function between steps, so the
-# pixels and their samples are drawn once a frame. It is the default here: on the harder
-# synthetic rooms its 3 steps track better than Adam's 10 iterations, in less time (README).
+# With $\mu \to 0$ it is Gauss-Newton's step; a step that raises the loss is refused and $\mu$
+# grows tenfold (towards a short gradient step), a kept one shrinks it tenfold. It has no learning
+# rate: its steps are as long as the loss says, where Adam's are about its rate whatever the
+# gradient. On the harder synthetic rooms its 3 steps track better than the authors' Adam at 10
+# iterations (those rooms' setting; `Config`'s `track_iters` is the paper's 8), in less time.
 #
-# The Jacobian $J$ is $6$ columns wide: one per component of the twist. Each residual depends on
-# the samples of one ray only, and each SDF residual on one sample only, so giving every sample
-# its own copy of the increment and back-propagating once per ray residual (colour's three,
-# depth's one) and once for all SDF residuals yields every row. With the colour weights detached
-# (the authors'), colour's rows see the features only, as Adam's gradient does.
+# $J$ has 6 columns, one per component of the twist $\xi = (\rho, \phi)$. A sample at $p$ in the
+# camera lands at $x = \mathbf{R}(p + \rho + \phi \times p) + t$ to first order, so
+# $\partial x / \partial \rho = \mathbf{R}$ and
+# $\partial x / \partial \phi = -\mathbf{R}[p]_\times$.
+# Each residual depends on the samples of one ray only, and each SDF residual on one sample only,
+# so giving every sample its own copy of the increment and back-propagating once per ray
+# residual (colour's three, depth's one) and once for all SDF residuals yields every row. With the
+# colour weights detached (the authors'), colour's rows see the features only, as Adam's gradient
+# does.
+#
+# What keeps it from running away where the map is young or the view leaves it:
+# - **One function a frame.** The pixels and their samples are drawn once, and so are the rays
+#   each term sees, the depth outliers and the counts that scale every residual, all at the start
+#   pose. Recomputed at each trial pose, a step that carried rays out of the bound or into the
+#   outliers would drop their residuals, and "lower" the loss by seeing less.
+# - **A trust region.** A step is shortened, as a whole, to move at most `lm_max_trans` (5 cm) and
+#   turn at most `lm_max_rot` (5°); and it is refused if fewer than `lm_keep_seen` (90 %) of the
+#   start's seen rays still meet the surface inside the bound.
+# - **No solve that cannot succeed.** A column of zeros in $J$ (a direction nothing depends on)
+#   gets a floor on its damping and no motion; a system with no solution refuses the step.
+# - **A frame that sees nothing of the map** (no measured surface point inside the bound) is not
+#   tracked: it keeps its guess, its line says `out of bound`, the run warns once, and the next
+#   frame starts from it without a velocity.
 
 
 # %%
@@ -1025,35 +1058,44 @@ def shortened(delta, max_trans, max_rot):
 
 
 # %%
-def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
-    """Levenberg-Marquardt on track_pixels pixels drawn once, and their samples: yields the pose
-    (4, 4) and its loss (), Eq. (11), at the start and after each of up to iters steps (a
-    refused step keeps the pose), stopping once a step is under lm_tol; nothing when no valid
-    depth lies clear of the border, or no drawn ray is seen.
-
-    The loss stays one function of the pose for the whole frame: the rays its terms see, the
-    depth outliers and so every residual's scale are fixed at the start pose. A step is kept
-    only if it lowers that loss and keeps lm_keep_seen of those rays' surface points inside
-    the bound (a step may not win by looking away from the map); it is shortened to the trust
-    region (lm_max_trans, lm_max_rot) first, and refused when it cannot be solved."""
-    H, W = depth.shape
+def draw_track_rays(cfg, colour, depth, frac, gen):
+    """track_pixels pixels uv (R, 2) with valid depth, track_edge clear of the border of a
+    frame (H, W, 3), (H, W) whose valid share there is frac, their measured rgb_m (R, 3) and
+    depth_m (R,), and their samples' depths z_vals (R, S)."""
     e = cfg.track_edge // cfg.downscale
-    usable = depth > 0
-    frac = usable[e:H - e, e:W - e].float().mean().item()
-    if not frac > 0:
-        return
-
-    uv = sample_pixels(usable[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
+    uv = sample_pixels((depth > 0)[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
     rgb_m = colour[uv[:, 1], uv[:, 0]]  # (R, 3)
     depth_m = depth[uv[:, 1], uv[:, 0]]  # (R,)
     z_vals = sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
-                      halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=gen)  # (R, S), fixed
+                      halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=gen)  # (R, S)
+    return uv, rgb_m, depth_m, z_vals
+
+
+def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
+    """Levenberg-Marquardt on track_pixels pixels and their samples: yields the pose (4, 4) and
+    its loss (), Eq. (11), at the start and after each of up to iters steps (a refused step
+    keeps the pose), stopping once a step is under lm_tol; nothing when no valid depth lies
+    clear of the border, or no drawn ray is seen.
+
+    The pixels are drawn once a frame, or with lm_fresh_pixels anew for each step (at the pose
+    reached, before the step is solved). For each set the loss stays one function of the pose:
+    the rays its terms see, the depth outliers and so every residual's scale are fixed where
+    the set was drawn. A step is kept only if it lowers that loss and keeps lm_keep_seen of
+    those rays' surface points inside the bound (a step may not win by looking away from the
+    map); it is shortened to the trust region (lm_max_trans, lm_max_rot) first, and refused
+    when it cannot be solved."""
+    H, W = depth.shape
+    e = cfg.track_edge // cfg.downscale
+    frac = (depth[e:H - e, e:W - e] > 0).float().mean().item()
+    if not frac > 0:
+        return
 
     model.requires_grad_(False)  # the map is frozen
     try:
         T = T_init
+        uv, rgb_m, depth_m, z_vals = draw_track_rays(cfg, colour, depth, frac, gen)
         lin = linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
-        masks = (lin.seen, lin.geo)  # fixed for the frame
+        masks = (lin.seen, lin.geo)  # fixed for this set of rays
         n_seen = lin.seen.sum().item()
         if not n_seen:
             return
@@ -1063,7 +1105,15 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         yield T, loss
 
         damping = cfg.lm_damping
-        for _ in range(iters):
+        for step in range(iters):
+            if step and cfg.lm_fresh_pixels:  # a new set, at the pose reached
+                uv, rgb_m, depth_m, z_vals = draw_track_rays(cfg, colour, depth, frac, gen)
+                lin = linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
+                masks = (lin.seen, lin.geo)
+                n_seen = lin.seen.sum().item()
+                r = lin.residuals()
+                loss = r.square().sum()
+                J = None
             if J is None:  # only for a step that will be taken: none after the last
                 J = jacobian(lin)
             delta = lm_step(J, r, damping)
@@ -1111,7 +1161,8 @@ def track_lm(model, cfg, K, colour, depth, T_init, gen, iters):
 
 # %% [markdown]
 # `track` is what the loop calls: Adam's iterations keeping the lowest-loss pose seen (the
-# authors'), or Levenberg-Marquardt's last, by `tracker`.
+# authors'), or Levenberg-Marquardt's last, by `tracker`. `track_iters` gives a frame its count:
+# the tracker's own (`track_iters` or `lm_iters`), `warmup_factor` times it for frames 1-3.
 
 
 # %%
@@ -1138,6 +1189,18 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
     if not n_steps:
         return T_init, None
     return orthonormalize(best_T), best_loss.item()
+
+
+# %%
+def track_iters(cfg, n):
+    """Tracking iterations of frame n (lm_iters with tracker = "lm"). Eq. (12) needs two earlier
+    poses, so frame 1 starts from frame 0's pose, and Adam's steps of about lr each cannot
+    cover a 2-3 cm move in track_iters: until the velocity prior rests on tracked motion,
+    frames get warmup_factor x more."""
+    iters = cfg.lm_iters if cfg.tracker == "lm" else cfg.track_iters
+    if 1 <= n <= cfg.warmup_frames:
+        return iters * cfg.warmup_factor
+    return iters
 
 
 # %% [markdown]
@@ -1222,6 +1285,17 @@ def select_window(overlap, size):
     return sorted(seeing.tolist()) + [len(overlap) - 1]
 
 
+def choose_window(cfg, K, keyframes, frame, gen):
+    """How much of the current frame (a Keyframe) each earlier Keyframe sees (B,), and the
+    window select_window takes from that: keyframe indices, oldest first."""
+    pts = covisible_points(frame, K, gen, pixels=cfg.covis_pixels, points=cfg.covis_points,
+                           near=cfg.covis_near, behind=cfg.covis_behind)
+    H, W = frame.depth.shape
+    kf_poses = torch.stack([kf.c2w for kf in keyframes])  # (B, 4, 4)
+    overlap = covisibility(pts, kf_poses, K, H, W, cfg.covis_margin)
+    return overlap, select_window(overlap, cfg.map_window)
+
+
 # %% [markdown]
 # ### Mapping: one window, optimised jointly
 #
@@ -1281,17 +1355,6 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
 
 
 # %%
-def choose_window(cfg, K, keyframes, frame, gen):
-    """How much of the current frame (a Keyframe) each earlier Keyframe sees (B,), and the
-    window select_window takes from that: keyframe indices, oldest first."""
-    pts = covisible_points(frame, K, gen, pixels=cfg.covis_pixels, points=cfg.covis_points,
-                           near=cfg.covis_near, behind=cfg.covis_behind)
-    H, W = frame.depth.shape
-    kf_poses = torch.stack([kf.c2w for kf in keyframes])  # (B, 4, 4)
-    overlap = covisibility(pts, kf_poses, K, H, W, cfg.covis_margin)
-    return overlap, select_window(overlap, cfg.map_window)
-
-
 def map_keyframe(model, cfg, K, keyframes, frame, gen):
     """Map the current frame (a Keyframe) over its window, refine the window's poses from the
     (joint_after + 2)-th keyframe on, and keep the frame as a keyframe. -> its pose, the loss."""
@@ -1935,7 +1998,7 @@ def draw_view(colour, rgb, depth, d_hat, tr, frame):
     colour_error = np.abs(rgb - colour).mean(-1)  # (H, W)
     depth_error = 100 * np.abs(d_hat_shown - depth_shown)  # (H, W) cm
 
-    fig = Figure(figsize=(11, 5.6))
+    fig = Figure(figsize=(11, 5.6), layout="constrained")
     axes = fig.subplots(2, 3)
 
     show_image(fig, axes[0, 0], np.clip(colour, 0, 1), "input colour")
@@ -1950,7 +2013,6 @@ def draw_view(colour, rgb, depth, d_hat, tr, frame):
                cmap="viridis", vmin=0, vmax=200 * tr)
 
     fig.suptitle(f"Frame {frame} re-rendered at its estimated pose")
-    fig.subplots_adjust(left=0.01, right=0.95, bottom=0.02, top=0.88, wspace=0.12, hspace=0.22)
     return fig
 
 
@@ -1969,7 +2031,7 @@ def draw_trajectory(est_t, gt_t, up):
     aligned = est_t @ R.T + t
     a, b = [k for k in range(3) if k != up]  # the floor's two axes
 
-    fig = Figure(figsize=(6, 5.4))
+    fig = Figure(figsize=(6, 5.4), layout="constrained")
     ax = fig.subplots()
 
     ax.plot(gt_t[:, a], gt_t[:, b], color="0.15", lw=1.5, label="ground truth")
@@ -2204,7 +2266,7 @@ def draw_factor_slice(g):
     """GridSlice -> a Figure: the coarse and finest basis channel (tiles marked), the
     coefficient channel, their product f, and s(x) with its zero level beside the ground
     truth's cross-section."""
-    fig = Figure(figsize=(13, 7.6))
+    fig = Figure(figsize=(13, 7.6), layout="constrained")
     axes = fig.subplots(2, 3)
     names = "xyz"
     origin = (g.extent[0], g.extent[2])
@@ -2258,7 +2320,6 @@ def draw_factor_slice(g):
     vertical = names[3 - sum(g.axes)]
     fig.suptitle(f"Factor grids (Sec. 3.1, Eq. 1): the geometry field on the slice "
                  f"{vertical} = {g.height:.2f} m")
-    fig.subplots_adjust(left=0.06, right=0.96, bottom=0.07, top=0.88, wspace=0.35, hspace=0.38)
     return fig
 
 
@@ -2367,7 +2428,7 @@ def shade_bands(ax, r):
 def draw_ray(r, title):
     """RayProfile -> a Figure: s at each sample, coloured by the loss term that sees it, over
     alpha, transmittance and weights; the whole ray on the left, D +- 2.5 tr on the right."""
-    fig = Figure(figsize=(13, 7))
+    fig = Figure(figsize=(13, 7), layout="constrained")
     axes = fig.subplots(2, 2, sharex="col")
 
     terms = [
@@ -2409,7 +2470,6 @@ def draw_ray(r, title):
     axes[1, 1].legend(fontsize=8, loc="upper right")
 
     fig.suptitle(title)
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.08, top=0.88, wspace=0.15, hspace=0.1)
     return fig
 
 
@@ -2511,7 +2571,7 @@ def draw_tracking(t, title, budgets):
     """TrackTrace -> a Figure: loss, translation and rotation error after each step, a line a
     start (and tracker), the kept pose starred, and each tracker's budget of steps in a run
     dotted (budgets: {label: steps})."""
-    fig = Figure(figsize=(13, 4.4))
+    fig = Figure(figsize=(13, 4.4), layout="constrained")
     axes = fig.subplots(1, 3)
 
     series = [
@@ -2536,10 +2596,10 @@ def draw_tracking(t, title, budgets):
         ax.grid(alpha=0.3)
 
     axes[0].set_yscale("log")
-    axes[0].legend(fontsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=3, fontsize=8)  # off the curves
 
     fig.suptitle(title + " (stars: the pose tracking keeps)")
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.13, top=0.85, wspace=0.3)
     return fig
 
 
@@ -2628,7 +2688,7 @@ def window_choice(cfg, K, keyframes, frames, gen):
 def draw_window(w, up, map_window):
     """WindowChoice -> a Figure: the co-visibility bars, the window's in orange, beside a top
     view (across world axis `up`) of the keyframe cameras, the window's highlighted."""
-    fig = Figure(figsize=(13, 5))
+    fig = Figure(figsize=(13, 5), layout="constrained")
     bars, top = fig.subplots(1, 2, width_ratios=(1.3, 1))
 
     chosen = np.isin(np.arange(len(w.overlap)), w.window)
@@ -2691,7 +2751,6 @@ def draw_window(w, up, map_window):
     top.legend(fontsize=8)
 
     fig.suptitle("Mapping window (Sec. 3.3): which keyframes are optimised with this one")
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.12, top=0.85, wspace=0.2)
     return fig
 
 
@@ -2720,7 +2779,7 @@ def figure_of_window(cfg, scene, ids, est, steps):
 def draw_glance(steps, aligned_cm):
     """A run's steps.txt columns (read_steps) and the per-frame aligned error (N,) or None ->
     a Figure: the error, the tracking loss and the mapping loss against the frame."""
-    fig = Figure(figsize=(12, 7.5))
+    fig = Figure(figsize=(12, 7.5), layout="constrained")
     error, track, mapping = fig.subplots(3, 1, sharex=True)
 
     frame = steps["frame"] + 1  # as the per-frame line counts
@@ -2740,13 +2799,13 @@ def draw_glance(steps, aligned_cm):
     mapping.set_ylabel("mapping loss, Eq. (11)")
     mapping.set_xlabel("frame")
 
-    for ax in (track, mapping):
-        ax.set_yscale("log")
+    for ax, values in ((track, steps["track_loss"]), (mapping, steps["map_loss"])):
+        if (values > 0).any():  # a loss of 0 (nothing seen) has no place on a log axis
+            ax.set_yscale("log")
     for ax in (error, track, mapping):
         ax.grid(alpha=0.3)
 
     fig.suptitle("The run at a glance (Sec. 3.3): every frame's error and losses")
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.07, top=0.93, hspace=0.12)
     return fig
 
 
@@ -2782,7 +2841,7 @@ def model_sizes(cfg, cell, sides=(1, 2, 5, 10, 20, 40)):
 
 def draw_model_sizes(sides, ours, dense, cell_cm):
     """model_sizes' numbers -> a Figure, both axes logarithmic, as the paper's Fig. 7."""
-    fig = Figure(figsize=(6.5, 4.8))
+    fig = Figure(figsize=(6.5, 4.8), layout="constrained")
     ax = fig.subplots()
 
     ax.loglog(sides, ours, "o-", color="tab:orange", label="factor grids + decoders (this model)")
@@ -2795,7 +2854,6 @@ def draw_model_sizes(sides, ours, dense, cell_cm):
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
 
-    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.12, top=0.92)
     return fig
 
 

@@ -271,6 +271,7 @@ DEFAULTS = [
     ("lm_max_trans", 0.05, "ours"),
     ("lm_max_rot", 0.0873, "ours"),  # 5 degrees
     ("lm_keep_seen", 0.9, "ours"),
+    ("lm_fresh_pixels", False, "ours"),
     ("map_iters_first", 1000, "authors"),
     ("map_window", 20, "authors"),  # their mapping_window_size; the paper names |W| only
     ("map_lr_grid", 0.02, "authors"),
@@ -1215,6 +1216,67 @@ def test_lm_step_solves_marquardts_damped_normal_equations():
     torch.testing.assert_close((H + 2.0 * torch.diag(H.diagonal())) @ step, -J.T @ r)
 
 
+def test_levenberg_marquardts_damping_starts_at_lm_damping_and_moves_tenfold(frame0_map, spy):
+    """lm_damping first; then a tenth of it after a kept step, ten times it after a refused
+    one (lm_tol 0: every step is taken, near the minimum some are refused)."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
+    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)
+    solves = spy("lm_step")
+    steps = dfslam.lm_steps(model, lm, scene.K, colour, depth, start, torch.Generator(), 10)
+    poses = [T.clone() for T, _ in steps]
+    dampings = [c["damping"] for c in solves]
+    assert dampings[0] == lm.lm_damping
+    kept = [not torch.equal(a, b) for a, b in zip(poses, poses[1:])]
+    assert any(kept) and not all(kept)
+    for k in range(len(dampings) - 1):
+        factor = 0.1 if kept[k] else 10.0
+        assert dampings[k + 1] == pytest.approx(dampings[k] * factor, rel=1e-12), k
+
+
+@pytest.mark.parametrize("tracker", ["lm", "adam"])
+def test_pixel_candidates_are_sized_by_the_valid_share_clear_of_the_border(tiny_model, spy,
+                                                                           tracker):
+    """The share of valid depth that sample_pixels sizes its candidates by is the share inside
+    the tracked region, not over the whole image, border included."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 3)
+    H, W = depth.shape
+    e = cfg.track_edge // cfg.downscale
+    depth = depth.clone()
+    depth[e:H // 2] = 0  # the inner region's upper half has no depth, the border keeps it
+    inner = (depth[e:H - e, e:W - e] > 0).float().mean().item()
+    whole = (depth > 0).float().mean().item()
+    assert abs(inner - whole) > 0.05
+    calls = spy("sample_pixels")
+    c = dataclasses.replace(cfg, tracker=tracker, lm_iters=1, track_iters=1)
+    dfslam.track(model, c, scene.K, colour, depth, gt, torch.Generator())
+    assert calls[0]["valid_frac"] == pytest.approx(inner)
+
+
+def test_with_fresh_pixels_each_step_draws_its_own_rays_at_the_pose_reached(frame0_map, spy):
+    """lm_fresh_pixels: each step linearises a new set of pixels and samples at the pose the
+    last step reached, and its trial is judged on that set, with that set's rays."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
+    lm = dataclasses.replace(cfg, tracker="lm", lm_fresh_pixels=True, lm_tol=0.0)
+    calls = spy("linearise")
+    poses = [T for T, _ in dfslam.lm_steps(model, lm, scene.K, colour, depth, start,
+                                           torch.Generator(), 3)]
+    sets = [c for c in calls if "masks" not in c]  # a set drawn: linearised without masks
+    trials = [c for c in calls if "masks" in c]
+    assert len(sets) == 3 and len(trials) == 3
+    assert not torch.equal(sets[0]["uv"], sets[1]["uv"])
+    for k in range(3):
+        torch.testing.assert_close(sets[k]["T"], poses[k])  # where the step starts
+        assert torch.equal(trials[k]["uv"], sets[k]["uv"])
+        assert torch.equal(trials[k]["z_vals"], sets[k]["z_vals"])
+    trans_cm, _ = dfslam.pose_error(poses[-1].double().numpy(), gt.double().numpy())
+    assert trans_cm < 0.3  # and it still converges
+
+
 def test_lm_step_refuses_what_it_cannot_solve_and_leaves_a_dead_component_still():
     """No residual moves with the twist (no ray seen): None, not an exception, at any damping.
     A column of zeros (a component nothing depends on): no step along it, the rest solved."""
@@ -1288,6 +1350,11 @@ def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(
 
     step = dfslam.Step(away, None, None, 0.001, 0.0, None, "out of bound")
     assert "track out of bound" in dfslam.frame_line(2, 40, step, 10.0, 60)
+
+    est = np.stack([away.double().numpy()] * 3)  # the tracking figure of such a frame: none
+    assert dfslam.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is None
+    est[:] = scene.poses[:3]
+    assert dfslam.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is not None
 
 
 def test_a_run_whose_frames_see_nothing_warns_once_naming_the_bound(tmp_path):
@@ -2054,6 +2121,38 @@ def test_an_estimated_bound_prints_as_it_is_used_to_the_cm():
     assert "never mapped" in lines[0]  # the warning says what a bound too small costs
 
 
+def test_an_estimated_bound_holds_the_first_camera_and_the_camera_must_be_strictly_inside():
+    """The estimate boxes frame 0's camera with its depth: a wall 2 m ahead and no margin still
+    leaves the camera in the box. A given bound with the first camera on its face is refused."""
+    depth = torch.full((48, 64), 2.0)
+    T0 = np.eye(4)
+    T0[:3, 3] = [0.3, -0.2, 0.1]
+    bound = dfslam.estimate_bound(depth, K_SMALL, T0, margin=0.1)
+    assert (bound[:, 0] < T0[:3, 3]).all() and (T0[:3, 3] < bound[:, 1]).all()
+    assert bound[2, 0] == pytest.approx(0.0)  # the camera's z 0.1, less the margin
+
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config(scene.config)
+    camera = scene.poses[0][:3, 3]
+    on_face = np.array(scene.bound, dtype=float)
+    on_face[0, 0] = camera[0]  # the camera exactly on the bound's lower x face
+    with pytest.raises(dfslam.InputError, match="does not contain the first camera"):
+        dfslam.prepare_scene(scene._replace(bound=on_face), cfg, log=quiet)
+
+
+def test_tum_bound_is_rounded_outward_to_the_cm(monkeypatch):
+    """surface_bound's box grows to the next cm on each side: never a reading left outside by
+    rounding (2.3449 -> 2.35, not 2.34)."""
+    prepare = data_script("prepare_tum")
+    surface = np.array([[0.1231, -0.4561, 1.0011], [1.2341, 0.4999, 2.3449]])
+    monkeypatch.setattr(prepare, "surface_points", lambda *args: surface)
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    poses[:, :3, 3] = [0.5, 0.0, 1.5]  # the cameras inside the surface's box
+    sequence = types.SimpleNamespace(poses=poses, depth_files=["a.png", "b.png"])
+    bound = np.array(prepare.surface_bound(sequence, None, margin=0.0))
+    np.testing.assert_allclose(bound, [[0.12, 1.24], [-0.46, 0.5], [1.0, 2.35]])
+
+
 def test_slow_no_ground_truth_no_bound_and_a_frame_without_depth(tmp_path, capsys):
     scene = copy_tiny(tmp_path / "custom", 5, meta=tiny_meta(bound=None), traj=False)
     iio.imwrite(scene / "results" / "depth000002.png", np.zeros((72, 96), np.uint16))
@@ -2227,6 +2326,22 @@ def test_culling_keeps_what_a_camera_saw_and_drops_the_rest():
     assert np.allclose(depths, [1.5, 2.03])
 
 
+def test_culling_reads_the_depth_at_the_projections_nearest_pixel():
+    """A vertex projecting to (2.6, 1.4) reads pixel (3, 1), the nearest: seen there, where
+    pixel (2, 1), the one truncation would read, has no depth."""
+    depth = np.zeros((4, 6))
+    depth[:, 3] = 2.0
+    K = (10.0, 10.0, 0.0, 0.0)
+    vertex = [2.6 * 2.0 / 10, 1.4 * 2.0 / 10, 2.0]
+    verts = np.array([vertex] * 3)
+    used, kept = dfslam.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
+    assert len(kept) == 1
+    depth[:, 3] = 0
+    depth[:, 2] = 2.0  # now only the truncated pixel has depth: unseen
+    used, kept = dfslam.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
+    assert len(kept) == 0
+
+
 def test_culling_through_a_turned_camera():
     """A camera yawed 40 degrees: a triangle it sees is kept, one the unturned camera would see
     is dropped (R and R^T differ, so the projection must use the right one)."""
@@ -2346,7 +2461,8 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
 
     def off(model, cfg, K, c2w, depth, gen):
-        colour = torch.full((*depth.shape, 3), 0.5)
+        measured = (depth > 0)[..., None]
+        colour = torch.where(measured, 0.5, 1.0).expand(*depth.shape, 3)  # 0.6 off: no depth
         return colour, torch.where(depth > 0, depth + 0.02, 5.0)  # 5 m where nothing measured
 
     read_frame = dfslam.read_frame
@@ -2355,7 +2471,7 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
         colour, depth = read_frame(scene, i)
         depth[:10] = 0  # no depth: left out
         return torch.full_like(colour, 0.4), depth
-    spy("render_image", off)
+    rendered = spy("render_image", off)
     spy("read_frame", grey)
     ids = [0, 1]
     est = scene.poses[ids]
@@ -2363,6 +2479,14 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
     metrics = dfslam.rerender_views(model, cfg, scene, ids, est, str(tmp_path))
     assert metrics["psnr_db"] == pytest.approx(20.0, abs=1e-4)
     assert metrics["depth_l1_cm"] == pytest.approx(2.0, abs=1e-4)
+
+    # Every eval_every-th view from the first on, each at its own estimated pose.
+    rendered.clear()
+    ids = [0, 2, 4, 6, 8]
+    every_2nd = dataclasses.replace(cfg, eval_every=2)
+    dfslam.rerender_views(model, every_2nd, scene, ids, scene.poses[ids], str(tmp_path))
+    poses = [c["c2w"].double().numpy() for c in rendered]
+    np.testing.assert_allclose(poses, scene.poses[[0, 4, 8]], atol=1e-6)
 
 
 # ---- Figures: each equation at work ----------------------------------------------------------
@@ -2808,6 +2932,71 @@ def test_the_ground_truths_section_is_drawn_on_the_slices_own_two_axes(tiny_mode
     assert len(segments) == 1 and np.allclose(np.array(segments[0]), expected)
 
 
+def text_past_the_edges(fig):
+    """What of fig, once drawn, reaches past its edges (by more than a pixel): each axes with
+    its title, labels and tick labels, and each figure legend and the title."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    edge = fig.bbox
+    parts = [(f"axes {k}", ax.get_tightbbox(renderer)) for k, ax in enumerate(fig.axes)]
+    parts += [("legend", legend.get_window_extent(renderer)) for legend in fig.legends]
+    if fig._suptitle is not None:
+        parts.append(("title", fig._suptitle.get_window_extent(renderer)))
+    past = []
+    for name, box in parts:
+        if box.x0 < edge.x0 - 1 or box.y0 < edge.y0 - 1 or box.x1 > edge.x1 + 1 or \
+                box.y1 > edge.y1 + 1:
+            past.append((name, box.bounds, edge.bounds))
+    return past
+
+
+def test_every_figure_lays_itself_out_with_no_label_past_its_edges(tiny_model):
+    """Each figure, drawn from numbers like a real run's (fr1/rpy's tracking losses of 0.7-1.5,
+    whose log ticks read 7 x 10^-1; a long title), keeps every label and tick label inside."""
+    scene, cfg, model = tiny_model
+    rng = np.random.default_rng(0)
+    H, W = 60, 80
+    colour = rng.random((H, W, 3))
+    depth = rng.uniform(0.5, 3.0, (H, W))
+    figures = {"view": dfslam.draw_view(colour, colour, depth, depth + 0.01, 0.06, frame=36)}
+
+    steps = np.arange(19)
+    loss = np.stack([1.5 * 0.7 ** (steps / 18), 1.4 - 0.7 * steps / 18, *[np.nan * steps] * 2])
+    loss[2:, :5] = [1.2, 0.9, 0.75, 0.72, 0.71]
+    error = np.abs(rng.normal(3, 2, loss.shape)) * np.isfinite(loss)
+    t = dfslam.TrackTrace(
+        starts=("Adam, from constant velocity, Eq. (12)", "Adam, from the previous pose",
+                "Levenberg-Marquardt, from constant velocity, Eq. (12)",
+                "Levenberg-Marquardt, from the previous pose"),
+        loss=loss, trans_cm=10 * error, rot_deg=error, kept=np.array([18, 18, 4, 4]),
+        poses=np.tile(np.eye(4), (*loss.shape, 1, 1)))
+    title = "Tracking (Eq. 11-12): frame 361 again on the final map"
+    figures["tracking"] = dfslam.draw_tracking(t, title, {"Adam: the budget's 14 steps": 14,
+                                                         "Levenberg-Marquardt: 3 steps": 3})
+
+    values = [np.linspace(0, 1, 40)] * 6
+    bands = [np.ones(40, bool)] * 3
+    figures["ray"] = dfslam.draw_ray(dfslam.RayProfile(*values, *bands, 0.5, 0.5, 0.06, 0.4),
+                                     "One ray of frame 361 through Eq. (2)-(4)")
+    figures["window"] = dfslam.draw_window(window_choice_of([1, 3, 4]), 2, 10)
+    n = 723
+    run_steps = {"frame": np.arange(n, dtype=float), "dist_cm": rng.random(n) * 10,
+                 "track_loss": rng.uniform(0.5, 1.5, n), "map_loss": rng.uniform(0.01, 0.1, n)}
+    figures["glance"] = dfslam.draw_glance(run_steps, rng.random(n) * 10)
+    figures["model_size"] = dfslam.figure_of_model_size(cfg, scene.bound)
+    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    g = dfslam.factor_slice(model, 2, 0.5, (verts, faces), pixels=30)
+    figures["factor_grids"] = dfslam.draw_factor_slice(g)
+    path = rng.normal(0, 1, (50, 3)).cumsum(0)
+    figures["trajectory"] = dfslam.draw_trajectory(path, path + 0.01, 2)
+
+    for name, fig in figures.items():
+        assert fig.get_layout_engine() is not None, name  # it lays itself out
+        assert text_past_the_edges(fig) == [], name
+
+
 def test_a_figure_drawn_twice_is_the_same_png(tmp_path):
     values = [np.linspace(0, 1, 5)] * 6  # z, surface, sdf, alpha, trans, weights
     bands = [np.ones(5, bool)] * 3
@@ -3075,6 +3264,55 @@ def test_every_equation_is_stated_in_the_markdown_just_before_the_code_that_firs
         assert before and f"\\tag{{{k}}}" in before[-1], k
 
 
+# The paper's Eq. (1)-(12) as DF-SLAM.tex writes them (its "sigmod" is a typo for sigmoid).
+PAPER_EQUATIONS = {
+    1: r"s(x_{i})=\mathbf{MLP}_g(f_g(x_i))",
+    2: r"\sigma(x_{i})=1-\exp \left(-\beta \cdot \operatorname{sigmod}\left(-s(x_{i}) \cdot "
+       r"\beta\right)\right)",
+    3: r"w_{i}=\sigma(x_{i}) \prod_{j=1}^{i-1}\left(1-\sigma(x_{j})\right)",
+    4: r"\hat{D}(r)=\sum_{i=1}^{N} w_{i} z_{i}",
+    5: r"f_a(r)=\sum_{i=1}^{N} w_{i}f_a(x_{i})",
+    6: r"\hat{C}(r)=\mathbf{MLP}_a(f_a(r))",
+    7: r"\mathcal{L}_c = \frac{1}{\left | R \right |} \sum_{r \in R} (C(r) - \hat{C}(r)) ^2",
+    8: r"\mathcal{L}_d = \frac{1}{\left | R_{vd} \right | }  \sum_{r \in R_{vd}} "
+       r"(D(r) - \hat{D}(r)) ^2",
+    9: r"\mathcal{L}_{fs} = \frac{1}{|R_{vd}|} \sum_{r \in R_{vd}} \frac{1}{|P^{fs}_r|} "
+       r"\sum_{x_i \in P^{fs}_r}^{} (s(x_i)- tr)^2",
+    10: r"\mathcal{L}_{sdf} = \frac{1}{|R_{vd}|} \sum_{r \in R_{vd}} \frac{1}{|P^{t}_r|} "
+        r"\sum_{x_i \in P^{t}_r}^{} (s(x_i) + z_i- D(r))^2",
+    11: r"\mathcal{L} = \lambda_{c}\mathcal{L}_c + \lambda_{d}\mathcal{L}_d + "
+        r"\lambda_{fs}\mathcal{L}_{fs} + \lambda_{sdf}\mathcal{L}_{sdf}",
+    12: r"\mathbf{T}_{i}=\mathbf{T}_{i-1} \mathbf{T}_{i-2}^{-1} \mathbf{T}_{i-1}",
+}
+
+
+def normalised_tex(tex):
+    """LaTeX with what does not change an equation's content taken out: spacing, \\left and
+    \\right, the font of \\mathrm / \\mathbf / \\operatorname, braces around a one-character
+    index, an empty superscript; the paper's "sigmod" read as sigmoid."""
+    tex = re.sub(r"\\(left|right)(?![a-zA-Z])", "", tex)
+    tex = re.sub(r"\\(mathrm|mathbf|operatorname)\{([^{}]*)\}", r"\2", tex)
+    tex = re.sub(r"\\[,;!]|\s+", "", tex)
+    tex = re.sub(r"([_^])\{(\w)\}", r"\1\2", tex)
+    return tex.replace("^{}", "").replace("sigmod", "sigmoid")
+
+
+def test_the_notebooks_equations_are_the_papers():
+    """Each \\tag{k} display equation of the markdown, normalised, is the paper's Eq. (k): an
+    index, a sign or a term edited in the markdown fails here."""
+    stated = {}
+    for kind, text in file_cells():
+        if kind != "markdown":
+            continue
+        for block in re.findall(r"\$\$(.*?)\$\$", text, re.S):
+            tag = re.search(r"\\tag\{(\d+)\}", block)
+            if tag:
+                stated[int(tag.group(1))] = normalised_tex(block.replace(tag.group(0), ""))
+    assert sorted(stated) == list(range(1, 13))
+    for k, paper in PAPER_EQUATIONS.items():
+        assert stated[k] == normalised_tex(paper), k
+
+
 def test_every_cell_is_short_enough_to_see_whole_and_sections_open_with_markdown():
     cells = file_cells()
     for kind, text in cells:
@@ -3165,6 +3403,30 @@ def test_a_long_runs_line_says_the_time_left():
     line = dfslam.frame_line(4, 700, step, 1.5, 3725)
     assert line.endswith("1:02:05 left")
     assert line.startswith("frame    5/700")
+
+
+def test_the_time_left_is_the_pace_so_far_times_the_frames_still_to_come(spy, tmp_path,
+                                                                          monkeypatch):
+    """A clock that moves 10 s between readings: after frame n of 3, 10 s a frame so far, and
+    3 - n frames to come, the one just done not among them."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "frames": 3, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    spy("slam", slam_at_T0([]))
+    ticks = iter(range(0, 10_000, 10))
+    monkeypatch.setattr(dfslam.time, "perf_counter", lambda: float(next(ticks)))
+    lines = []
+    dfslam.run(cfg, scene, str(tmp_path), log=lines.append)
+    left = [line.split()[-2] for line in lines if line.startswith("frame")]
+    assert left == ["0:20", "0:10", "0:00"]
+
+
+def test_help_shows_each_flags_default():
+    parser = dfslam.build_parser()
+    assert "[default 0.06]" in " ".join(parser.format_help().split())  # tr, as printed
+    helps = {action.dest: action.help for action in parser._actions}
+    for f in dataclasses.fields(dfslam.Config):
+        assert helps[f.name].endswith(f"[default {f.default}]"), f.name
 
 
 def test_help_lists_the_flags_in_configs_sections():
