@@ -1103,6 +1103,22 @@ def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model
         assert alone == pytest.approx(terms[k].item(), rel=1e-5), name
 
 
+def test_linearise_uses_the_rays_it_is_given_not_those_it_finds(tiny_model):
+    """masks fix which rays each term sees: a ray left out has no residual, whatever the pose
+    says, and the counts that scale the rest are the masks' (Levenberg-Marquardt holds the
+    start pose's masks for every trial)."""
+    scene, _, model = tiny_model
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model)
+    found = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
+    assert found.seen.all()
+    half = torch.arange(200) < 100
+    given = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, (half, half & found.geo))
+    assert torch.equal(given.seen, half)
+    assert (given.per_ray[~half] == 0).all() and (given.per_sample[~half] == 0).all()
+    colour_half = found.per_ray[half, :3] * (200 / 100) ** 0.5  # a mean over half the rays
+    torch.testing.assert_close(given.per_ray[half, :3], colour_half)
+
+
 def central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h):
     """The residuals' Jacobian (M, 6) by central differences of T exp(+-h e_k)."""
     columns = []
