@@ -143,7 +143,6 @@ class Config:
     lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (trust region)
     lm_max_rot: float = 0.0873  # ours: and to turn 0.0873 rad = 5 degrees
     lm_keep_seen: float = 0.9  # ours: a step must keep this share of the start's seen rays in bound
-    lm_fresh_pixels: bool = False  # ours: new pixels and samples for each step, as Adam's
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)
     map_every: int = 4  # paper: map every k-th frame (each mapped frame becomes a keyframe)
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
@@ -1072,18 +1071,16 @@ def draw_track_rays(cfg, colour, depth, frac, gen):
 
 
 def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
-    """Levenberg-Marquardt on track_pixels pixels and their samples: yields the pose (4, 4) and
-    its loss (), Eq. (11), at the start and after each of up to iters steps (a refused step
-    keeps the pose), stopping once a step is under lm_tol; nothing when no valid depth lies
-    clear of the border, or no drawn ray is seen.
+    """Levenberg-Marquardt on track_pixels pixels drawn once, and their samples: yields the pose
+    (4, 4) and its loss (), Eq. (11), at the start and after each of up to iters steps (a
+    refused step keeps the pose), stopping once a step is under lm_tol; nothing when no valid
+    depth lies clear of the border, or no drawn ray is seen.
 
-    The pixels are drawn once a frame, or with lm_fresh_pixels anew for each step (at the pose
-    reached, before the step is solved). For each set the loss stays one function of the pose:
-    the rays its terms see, the depth outliers and so every residual's scale are fixed where
-    the set was drawn. A step is kept only if it lowers that loss and keeps lm_keep_seen of
-    those rays' surface points inside the bound (a step may not win by looking away from the
-    map); it is shortened to the trust region (lm_max_trans, lm_max_rot) first, and refused
-    when it cannot be solved."""
+    The loss stays one function of the pose for the whole frame: the rays its terms see, the
+    depth outliers and so every residual's scale are fixed at the start pose. A step is kept
+    only if it lowers that loss and keeps lm_keep_seen of those rays' surface points inside
+    the bound (a step may not win by looking away from the map); it is shortened to the trust
+    region (lm_max_trans, lm_max_rot) first, and refused when it cannot be solved."""
     H, W = depth.shape
     e = cfg.track_edge // cfg.downscale
     frac = (depth[e:H - e, e:W - e] > 0).float().mean().item()
@@ -1095,7 +1092,7 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         T = T_init
         uv, rgb_m, depth_m, z_vals = draw_track_rays(cfg, colour, depth, frac, gen)
         lin = linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
-        masks = (lin.seen, lin.geo)  # fixed for this set of rays
+        masks = (lin.seen, lin.geo)  # fixed for the frame
         n_seen = lin.seen.sum().item()
         if not n_seen:
             return
@@ -1105,15 +1102,7 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         yield T, loss
 
         damping = cfg.lm_damping
-        for step in range(iters):
-            if step and cfg.lm_fresh_pixels:  # a new set, at the pose reached
-                uv, rgb_m, depth_m, z_vals = draw_track_rays(cfg, colour, depth, frac, gen)
-                lin = linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
-                masks = (lin.seen, lin.geo)
-                n_seen = lin.seen.sum().item()
-                r = lin.residuals()
-                loss = r.square().sum()
-                J = None
+        for _ in range(iters):
             if J is None:  # only for a step that will be taken: none after the last
                 J = jacobian(lin)
             delta = lm_step(J, r, damping)

@@ -271,7 +271,6 @@ DEFAULTS = [
     ("lm_max_trans", 0.05, "ours"),
     ("lm_max_rot", 0.0873, "ours"),  # 5 degrees
     ("lm_keep_seen", 0.9, "ours"),
-    ("lm_fresh_pixels", False, "ours"),
     ("map_iters_first", 1000, "authors"),
     ("map_window", 20, "authors"),  # their mapping_window_size; the paper names |W| only
     ("map_lr_grid", 0.02, "authors"),
@@ -1269,28 +1268,6 @@ def test_pixel_candidates_are_sized_by_the_valid_share_clear_of_the_border(tiny_
     c = dataclasses.replace(cfg, tracker=tracker, lm_iters=1, track_iters=1)
     dfslam.track(model, c, scene.K, colour, depth, gt, torch.Generator())
     assert calls[0]["valid_frac"] == pytest.approx(inner)
-
-
-def test_with_fresh_pixels_each_step_draws_its_own_rays_at_the_pose_reached(frame0_map, spy):
-    """lm_fresh_pixels: each step linearises a new set of pixels and samples at the pose the
-    last step reached, and its trial is judged on that set, with that set's rays."""
-    scene, cfg, model = frame0_map
-    colour, depth, gt = tiny_frame(scene, 0)
-    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
-    lm = dataclasses.replace(cfg, tracker="lm", lm_fresh_pixels=True, lm_tol=0.0)
-    calls = spy("linearise")
-    poses = [T for T, _ in dfslam.lm_steps(model, lm, scene.K, colour, depth, start,
-                                           torch.Generator(), 3)]
-    sets = [c for c in calls if "masks" not in c]  # a set drawn: linearised without masks
-    trials = [c for c in calls if "masks" in c]
-    assert len(sets) == 3 and len(trials) == 3
-    assert not torch.equal(sets[0]["uv"], sets[1]["uv"])
-    for k in range(3):
-        torch.testing.assert_close(sets[k]["T"], poses[k])  # where the step starts
-        assert torch.equal(trials[k]["uv"], sets[k]["uv"])
-        assert torch.equal(trials[k]["z_vals"], sets[k]["z_vals"])
-    trans_cm, _ = dfslam.pose_error(poses[-1].double().numpy(), gt.double().numpy())
-    assert trans_cm < 0.3  # and it still converges
 
 
 def test_lm_step_refuses_what_it_cannot_solve_and_leaves_a_dead_component_still():
