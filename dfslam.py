@@ -533,7 +533,7 @@ class SceneModel(nn.Module):
 # and $1 - e^{-\beta}$, that the ray ends at sample $i$, with no spacing between samples in it
 # (NeRF's $1 - e^{-\sigma \delta}$ needs one; this does not). Eq. (3)'s weight is one opacity times
 # the transmittances $1 - \sigma_j$ of the samples before it, so it is never negative, and the
-# weights telescope: $\sum_i w_i = 1 - \prod_i (1 - \sigma_i) \le 1$. With $\beta = 10$ the opacity
+# weights telescope: $\sum_i w_i = 1 - \prod_i (1 - \sigma_i) \leq 1$. With $\beta = 10$ the opacity
 # is almost 1 once $s < 0$ and almost 0 for $s > 0.5$: the weight gathers where $s$ crosses zero,
 # and Eq. (4) turns that into a depth. The product runs over samples sorted by depth.
 
@@ -1155,6 +1155,17 @@ def track_lm(model, cfg, K, colour, depth, T_init, gen, iters):
 
 
 # %%
+def track_iters(cfg, n):
+    """Tracking iterations of frame n (lm_iters with tracker = "lm"). Eq. (12) needs two earlier
+    poses, so frame 1 starts from frame 0's pose, and Adam's steps of about lr each cannot
+    cover a 2-3 cm move in track_iters: until the velocity prior rests on tracked motion,
+    frames get warmup_factor x more."""
+    iters = cfg.lm_iters if cfg.tracker == "lm" else cfg.track_iters
+    if 1 <= n <= cfg.warmup_frames:
+        return iters * cfg.warmup_factor
+    return iters
+
+
 def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
     """Pose-only optimisation of one frame (H, W, 3), (H, W) on the frozen map, from T_init
     (4, 4), for iters (default track_iters): the pose with the lowest loss seen (as the authors)
@@ -1178,18 +1189,6 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
     if not n_steps:
         return T_init, None
     return orthonormalize(best_T), best_loss.item()
-
-
-# %%
-def track_iters(cfg, n):
-    """Tracking iterations of frame n (lm_iters with tracker = "lm"). Eq. (12) needs two earlier
-    poses, so frame 1 starts from frame 0's pose, and Adam's steps of about lr each cannot
-    cover a 2-3 cm move in track_iters: until the velocity prior rests on tracked motion,
-    frames get warmup_factor x more."""
-    iters = cfg.lm_iters if cfg.tracker == "lm" else cfg.track_iters
-    if 1 <= n <= cfg.warmup_frames:
-        return iters * cfg.warmup_factor
-    return iters
 
 
 # %% [markdown]

@@ -3186,8 +3186,10 @@ def test_the_parser_builds_when_the_file_is_pasted_into_a_notebook():
 
 
 def code_names(code):
-    """The global and attribute names a function's code (and its nested code) uses."""
-    names = set(code.co_names)
+    """The global names a function's code (and its nested code) reads: not its attributes
+    (cfg.map_window is no call of map_window)."""
+    import dis
+    names = {op.argval for op in dis.get_instructions(code) if op.opname == "LOAD_GLOBAL"}
     for const in code.co_consts:
         if inspect.iscode(const):
             names |= code_names(const)
