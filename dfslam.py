@@ -126,6 +126,7 @@ class Config:
     track_weights: Losses = Losses(5.0, 0.1, 10.0, 5000.0, 50.0)  # authors' tracker (Replica)
     map_weights: Losses = Losses(5.0, 0.1, 5.0, 2000.0, 10.0)  # authors' mapper (Replica)
     centre_band: float = 0.4  # authors: SDF centre band |z - D| < 0.4 tr, tail the rest of tr
+    depth_noise: tuple = (1.0, 0.0, 0.0)  # ours: tracking depth sigma a + b (D - c)^2; b = 0: flat
     # -- tracking (Sec. 3.3; learning rates and betas from the authors)
     track_pixels: int = 2000  # paper: R_t
     track_iters: int = 8  # paper (Replica)
@@ -716,19 +717,32 @@ def ray_mean(err, mask):
     return per_ray.sum() / (count > 0).sum().clamp(min=1)
 
 
-def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band):
+def noise_weights(depth_m, geo, noise):
+    """Each ray's inverse variance of its measured depth depth_m (R,), sigma = a + b (D - c)^2
+    for noise = (a, b, c), divided by its mean over the rays geo (R,) keeps: (R,), mean 1
+    there. b = 0: every ray 1."""
+    a, b, c = noise
+    inverse_variance = 1 / (a + b * (depth_m - c) ** 2) ** 2  # (R,)
+    mean = masked_mean(inverse_variance, geo)
+    return inverse_variance / torch.where(mean > 0, mean, 1)
+
+
+def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band,
+               noise=(1.0, 0.0, 0.0)):
     """The losses of Eq. (7)-(10) -> Losses. rgb, rgb_m (R, 3) rendered and measured; depth,
     depth_m (R,); sdf, z_vals (R, S); seen (R,) rays the colour term sees, geo (R,) those the
-    depth and SDF terms see."""
+    depth and SDF terms see; noise, the depth sensor's (noise_weights), weights the terms
+    measured against the depth, Eq. (8) and (10)."""
     front, centre, tail = sample_masks(z_vals, depth_m, tr=tr, centre_band=centre_band)
     front = front & geo[:, None]  # (R, S)
     centre = centre & geo[:, None]
     tail = tail & geo[:, None]
+    w = noise_weights(depth_m, geo, noise)  # (R,)
 
     # s is in units of tr: the SDF terms compare s tr with the distance to the measured surface.
-    sdf_err = (sdf * tr + z_vals - depth_m[:, None]) ** 2  # (R, S) metres^2
+    sdf_err = (sdf * tr + z_vals - depth_m[:, None]) ** 2 * w[:, None]  # (R, S) metres^2
     colour = masked_mean(((rgb_m - rgb) ** 2).mean(-1), seen)  # Eq. (7)
-    depth = masked_mean((depth_m - depth) ** 2, geo)  # Eq. (8)
+    depth = masked_mean((depth_m - depth) ** 2 * w, geo)  # Eq. (8)
     free_space = ray_mean((sdf - 1) ** 2, front)  # Eq. (9): target s = 1, i.e. tr
     sdf_centre = ray_mean(sdf_err, centre)  # Eq. (10), centre band
     sdf_tail = ray_mean(sdf_err, tail)  # Eq. (10), tail band
@@ -748,6 +762,16 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
 # whose measured surface point lies outside the bound, are skipped by every term. While tracking,
 # a ray whose depth error exceeds 10 times the median skips the depth and SDF terms (the authors'
 # rule against occlusions and holes in the map); mapping keeps every ray.
+#
+# **Depth noise (ours, tracking only).** A structured-light sensor's depth error grows with the
+# square of the depth: for the Kinect, $\sigma_z \approx 1.2\,\mathrm{mm} + 1.9\,\mathrm{mm}
+# \cdot (z/\mathrm{m} - 0.4)^2$ (Nguyen et al., 3DIMPVT 2012), 1.9 mm at 1 m and 14 mm at 3 m.
+# With `depth_noise` = $(a, b, c)$ for $\sigma = a + b\,(D - c)^2$, the tracker's terms measured
+# against the depth, Eq. (8) and (10), become weighted means: ray $r$ weighs
+# $w_r \propto 1/\sigma(D(r))^2$, scaled to mean 1 over the rays those terms see, so that the
+# $\lambda$ keep their meaning. A view across a room then leans on its few near points, which pin
+# where the camera is; far ones mostly say where it looks. The default $b = 0$ weighs every ray
+# alike (the paper); the TUM converter writes the Kinect's.
 
 
 # %%
@@ -775,7 +799,8 @@ def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier):
     return seen, geo
 
 
-def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier):
+def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier,
+               noise=(1.0, 0.0, 0.0)):
     """Eq. (11) and its terms for pixels uv (R, 2) seen from c2w (R, 4, 4), measured rgb_m
     (R, 3), depth_m (R,). Rays without depth, or whose measured surface point lies outside the
     map's bound, are skipped (as the authors); rays whose depth error exceeds `outlier` x the
@@ -784,7 +809,7 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier)
     rgb, depth, sdf, z_vals = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
     seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(), outlier)
     terms = loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, tr=cfg.tr,
-                       centre_band=cfg.centre_band)
+                       centre_band=cfg.centre_band, noise=noise)
     return total_loss(terms, weights), terms
 
 
@@ -878,7 +903,8 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
             rgb_m = colour[v, u]  # (R, 3)
             depth_m = depth[v, u]  # (R,)
             loss, _ = frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen,
-                                 weights=cfg.track_weights, outlier=cfg.track_outlier)
+                                 weights=cfg.track_weights, outlier=cfg.track_outlier,
+                                 noise=cfg.depth_noise)
             yield T.detach(), loss.detach()
 
             opt.zero_grad()
@@ -968,7 +994,8 @@ def ray_mean_scale(mask):
     return mask / (count.clamp(min=1) * rays.clamp(min=1)).sqrt()
 
 
-def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band, weights):
+def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band, weights,
+              noise=(1.0, 0.0, 0.0)):
     """Eq. (11) as residuals whose squares sum to total_loss(loss_terms(...)), arguments as
     loss_terms' -> per ray (R, 4), per sample (R, S). A sample is in one SDF band at most."""
     front, centre, tail = sample_masks(z_vals, depth_m, tr=tr, centre_band=centre_band)
@@ -976,12 +1003,13 @@ def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_
     centre = centre & geo[:, None]
     tail = tail & geo[:, None]
     lam = weights
+    w = noise_weights(depth_m, geo, noise).sqrt()  # (R,)
 
     colour = (rgb_m - rgb) * (lam.colour / 3) ** 0.5 * mean_scale(seen)[:, None]  # Eq. (7)
-    depth = (depth_m - depth) * lam.depth ** 0.5 * mean_scale(geo)  # Eq. (8)
+    depth = (depth_m - depth) * lam.depth ** 0.5 * mean_scale(geo) * w  # Eq. (8)
     free_space = (sdf - 1) * lam.free_space ** 0.5 * ray_mean_scale(front)  # Eq. (9)
     band = (lam.sdf_centre ** 0.5 * ray_mean_scale(centre)
-            + lam.sdf_tail ** 0.5 * ray_mean_scale(tail))
+            + lam.sdf_tail ** 0.5 * ray_mean_scale(tail)) * w[:, None]
     sdf_band = (sdf * tr + z_vals - depth_m[:, None]) * band  # Eq. (10), both bands
 
     per_ray = torch.cat([colour, depth[:, None]], -1)  # (R, 4)
@@ -1015,7 +1043,7 @@ def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
     seen, geo = masks or (inside, geo_here)
     per_ray, per_sample = residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo,
                                     tr=cfg.tr, centre_band=cfg.centre_band,
-                                    weights=cfg.track_weights)
+                                    weights=cfg.track_weights, noise=cfg.depth_noise)
     return Linearised(per_ray, per_sample, rho, phi, seen, geo, inside)
 
 
@@ -3160,6 +3188,8 @@ def as_config(values, source="config"):
     need(len(cfg.basis_dims) == len(cfg.basis_resos) == len(cfg.freq_bands),
          f"{source}: basis_dims, basis_resos and freq_bands: one value a level")
     need(cfg.tracker in ("adam", "lm"), f"{source}: tracker is 'adam' or 'lm', not {cfg.tracker!r}")
+    need(len(cfg.depth_noise) == 3 and cfg.depth_noise[0] > 0,
+         f"{source}: depth_noise is three numbers a b c, sigma = a + b (D - c)^2, a > 0")
     return cfg
 
 

@@ -782,9 +782,9 @@ def test_sample_masks_partition_the_samples():
     assert not front.any()
 
 
-def slow_sdf_terms(z, D, sdf, valid, tr):
+def slow_sdf_terms(z, D, sdf, valid, tr, w=None):
     """Eq. (9)-(10) one ray and one sample at a time: the mean of each ray's samples in a band,
-    then the mean over the rays that have any."""
+    then the mean over the rays that have any; Eq. (10)'s ray means scaled by w (a ray's)."""
     per_ray = {"fs": [], "centre": [], "tail": []}
     for r in range(len(z)):
         if not valid[r]:
@@ -801,7 +801,8 @@ def slow_sdf_terms(z, D, sdf, valid, tr):
                 bands["tail"].append(e)
         for key, values in bands.items():
             if values:
-                per_ray[key].append(sum(values) / len(values))
+                scale = 1.0 if key == "fs" or w is None else w[r]
+                per_ray[key].append(scale * sum(values) / len(values))
     return [sum(v) / len(v) if v else 0.0 for v in per_ray.values()]
 
 
@@ -828,6 +829,52 @@ def test_loss_terms_match_per_ray_loops():
     total = sum(w * e for w, e in zip(weights, expect))
     assert math.isclose(dfslam.total_loss(terms, weights).item(), total, rel_tol=1e-5)  # (11)
     assert terms._fields == ("colour", "depth", "free_space", "sdf_centre", "sdf_tail")
+
+
+def test_noise_weights_are_inverse_variances_of_mean_one_over_the_rays_kept():
+    """A ray's weight is 1 / sigma(D)^2 for sigma = a + b (D - c)^2 (Kinect's model with
+    Nguyen et al.'s numbers), divided by the mean over the depth terms' rays: a weighted mean
+    whose weights average 1, so the lambdas of Eq. (11) keep their meaning. b = 0: all 1."""
+    D = torch.tensor([0.8, 1.0, 2.0, 3.0, 0.0])
+    geo = torch.tensor([True, True, True, True, False])
+    noise = (0.0012, 0.0019, 0.4)
+    sigma = [0.0012 + 0.0019 * (d - 0.4) ** 2 for d in D.tolist()]
+    inverse = [1 / s ** 2 for s in sigma]
+    mean = sum(inverse[:4]) / 4
+    w = dfslam.noise_weights(D, geo, noise)
+    assert np.allclose(w.tolist(), [i / mean for i in inverse], rtol=1e-5)
+    assert w[geo].mean().item() == pytest.approx(1.0, rel=1e-6)
+    assert w[2] / w[3] == pytest.approx((sigma[3] / sigma[2]) ** 2, rel=1e-5)  # far counts less
+    assert dfslam.noise_weights(D, geo, (1.0, 0.0, 0.0)).tolist() == [1.0] * 5
+    assert dfslam.noise_weights(D, torch.zeros(5, dtype=torch.bool), noise).isfinite().all()
+
+
+def test_depth_noise_weights_the_terms_measured_against_the_depth_only():
+    """Eq. (8) and (10) become weighted means with noise_weights' weights; the colour and
+    free-space terms, whose residuals do not hold D, are as they were."""
+    g = torch.Generator().manual_seed(6)
+    R, S, tr = 6, 30, 0.06
+    D = 0.5 + 2.5 * torch.rand(R, generator=g)
+    z = torch.sort(torch.rand(R, S, generator=g) * 1.2 * D[:, None], -1).values
+    sdf = torch.randn(R, S, generator=g)
+    rgb = torch.rand(R, 3, generator=g)
+    C = torch.rand(R, 3, generator=g)
+    depth = D + 0.01 * torch.randn(R, generator=g)
+    valid = torch.tensor([True, True, False, True, True, True])
+    seen = torch.ones(R, dtype=torch.bool)
+    noise = (0.0012, 0.0019, 0.4)
+    w = dfslam.noise_weights(D, valid, noise)
+    terms = dfslam.loss_terms(rgb, depth, sdf, z, C, D, seen, valid, tr=tr, centre_band=0.4,
+                              noise=noise)
+    plain = dfslam.loss_terms(rgb, depth, sdf, z, C, D, seen, valid, tr=tr, centre_band=0.4)
+    expect = [
+        ((C - rgb) ** 2).mean().item(),
+        (w * (D - depth) ** 2)[valid].mean().item(),
+        *slow_sdf_terms(z, D, sdf, valid, tr, w.tolist()),
+    ]
+    assert np.allclose([t.item() for t in terms], expect, rtol=1e-5, atol=1e-12)
+    assert terms.colour == plain.colour and terms.free_space == plain.free_space
+    assert terms.depth != pytest.approx(plain.depth.item(), rel=1e-3)  # it does weigh
 
 
 def terms_of(model, cfg, uv, depth, rgb, rays):
@@ -1025,6 +1072,26 @@ def pose_increment(T, T1):
     return rho, phi
 
 
+@pytest.mark.parametrize("tracker", ["adam", "lm"])
+def test_depth_noise_weighs_tracking_and_not_mapping(tiny_model, spy, tracker):
+    """Both trackers weigh rays by depth_noise (Adam's loss, LM's residuals); the mapper weighs
+    every ray alike whatever depth_noise says (measured on tracking only)."""
+    scene, cfg, model = tiny_model
+    noise = (0.0012, 0.0019, 0.4)
+    cfg = dataclasses.replace(cfg, tracker=tracker, depth_noise=noise, track_iters=1,
+                              lm_iters=1, map_iters=1)
+    calls = spy("noise_weights")
+    colour, depth, T = tiny_frame(scene, 2)
+    g = torch.Generator().manual_seed(0)
+    dfslam.track(model, cfg, scene.K, colour, depth, T, g)
+    assert calls and all(c["noise"] == noise for c in calls)
+
+    calls.clear()
+    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
+    dfslam.map_window(copy.deepcopy(model), cfg, scene.K, [kf, kf], g, iters=1, n_fixed=1)
+    assert calls and all(c["noise"] == (1.0, 0.0, 0.0) for c in calls)
+
+
 def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, spy):
     """Adam's first step moves every parameter by its learning rate, so the second iteration's
     pose is T exp(xi) with |rho_k| = lr_trans and |phi_k| = lr_rot: in tracking and in mapping,
@@ -1076,9 +1143,10 @@ def lm_problem(tiny_model, dtype=torch.float32, **changes):
     return cfg, scene.K, uv, T, z, rgb_m, depth_m
 
 
-def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model):
+@pytest.mark.parametrize("noise", [(1.0, 0.0, 0.0), (0.0012, 0.0019, 0.4)])
+def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model, noise):
     scene, _, model = tiny_model
-    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model)
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, depth_noise=noise)
     lin = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
     assert lin.per_ray.shape == (200, 4)
     assert lin.per_sample.shape == z.shape
@@ -1089,7 +1157,7 @@ def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model
     seen, geo = dfslam.rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth,
                                  cfg.track_outlier)
     terms = dfslam.loss_terms(rgb, depth, sdf, z, rgb_m, depth_m, seen, geo, tr=cfg.tr,
-                              centre_band=cfg.centre_band)
+                              centre_band=cfg.centre_band, noise=noise)
     loss = dfslam.total_loss(terms, cfg.track_weights)
     assert lin.residuals().square().sum().item() == pytest.approx(loss.item(), rel=1e-5)
 
@@ -3715,6 +3783,8 @@ def test_tum_freiburg_camera_by_name_and_undistortion_by_the_lens_model(tmp_path
     assert meta["config"]["track_weights"] == {"sdf_centre": 6000.0}  # the authors' fr1 weight
     assert meta["config"]["track_iters"] == 15
     assert meta["config"]["map_iters"] == 30  # paper
+    assert meta["config"]["depth_noise"] == [0.0012, 0.0019, 0.4]  # Nguyen et al.'s Kinect
+    assert dfslam.as_config(meta["config"]).depth_noise == (0.0012, 0.0019, 0.4)
     assert len(list((tmp_path / "out" / "results").glob("frame*.png"))) == 1  # --frames 1
 
     # an image that varies along both axes: undistorted, each pixel holds the value at the point
