@@ -169,13 +169,12 @@ class Config:
     n_pictures: int = 3  # input | rendered | error pictures written
     picture_dpi: int = 100  # pixels per inch of each picture and figure (PNG)
     render_chunk: int = 8192  # rays per batch when rendering whole images
-    # -- input
+    # -- input and run
     frames: int = 0  # use the first N frames (0 = all)
     stride: int = 1  # use every k-th frame
     downscale: int = 1  # shrink images and intrinsics together by this factor
     crop_edge: int = 0  # pixels cut from every border first (authors: TUM 8, ScanNet 10)
     bound_margin: float = 1.0  # metres added around a bound estimated from the first frame
-    # -- run
     seed: int = 0  # same seed, device and thread count: the same trajectory
     device: str = "auto"  # auto = cuda, then mps, then cpu
     lookup_split: int = 8  # CPU lookup (trilinear_stacked): points in this many batches
@@ -946,6 +945,8 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 # residual (colour's three, depth's one) and once for all SDF residuals yields every row. With the
 # colour weights detached (the authors'), colour's rows see the features only, as Adam's gradient
 # does.
+# The depth-noise weights (`depth_noise`, Eq. (11)'s cell) scale a ray's depth and SDF rows; they
+# depend on the measured depth and the rays seen only, so they too stay fixed for the frame.
 #
 # What keeps it from running away where the map is young or the view leaves it:
 # - **One function a frame.** The pixels and their samples are drawn once, and so are the rays

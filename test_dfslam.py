@@ -3500,7 +3500,7 @@ def test_help_lists_the_flags_in_configs_sections():
     for f in dataclasses.fields(dfslam.Config):
         assert f.name in groups[sections[f.name]]
     titles = [title.split(" (")[0] for title in groups]
-    for name in ("representation", "rendering", "losses", "tracking", "mapping", "input", "run"):
+    for name in ("representation", "rendering", "losses", "tracking", "mapping", "input and run"):
         assert name in titles
     assert "map_iters" in groups[sections["map_iters"]] and sections["map_iters"].startswith(
         "mapping")
