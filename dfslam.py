@@ -727,7 +727,7 @@ def noise_weights(depth_m, geo, noise):
 
 
 def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band,
-               noise=(1.0, 0.0, 0.0)):
+               noise=Config.depth_noise):
     """The losses of Eq. (7)-(10) -> Losses. rgb, rgb_m (R, 3) rendered and measured; depth,
     depth_m (R,); sdf, z_vals (R, S); seen (R,) rays the colour term sees, geo (R,) those the
     depth and SDF terms see; noise, the depth sensor's (noise_weights), weights the terms
@@ -799,7 +799,7 @@ def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier):
 
 
 def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier,
-               noise=(1.0, 0.0, 0.0)):
+               noise=Config.depth_noise):
     """Eq. (11) and its terms for pixels uv (R, 2) seen from c2w (R, 4, 4), measured rgb_m
     (R, 3), depth_m (R,). Rays without depth, or whose measured surface point lies outside the
     map's bound, are skipped (as the authors); rays whose depth error exceeds `outlier` x the
@@ -996,7 +996,7 @@ def ray_mean_scale(mask):
 
 
 def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band, weights,
-              noise=(1.0, 0.0, 0.0)):
+              noise=Config.depth_noise):
     """Eq. (11) as residuals whose squares sum to total_loss(loss_terms(...)), arguments as
     loss_terms' -> per ray (R, 4), per sample (R, S). A sample is in one SDF band at most."""
     front, centre, tail = sample_masks(z_vals, depth_m, tr=tr, centre_band=centre_band)
