@@ -965,12 +965,14 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 
 # %%
 class Linearised(NamedTuple):
-    """Eq. (11)'s residuals at a pose, with what their Jacobian needs: per ray (R, 4), colour's
-    three and depth's one; per sample (R, S), the SDF terms'; each sample's copy of the twist
+    """Eq. (11)'s residuals at a pose, with what their Jacobian needs: per ray, colour's three
+    (R, 3) and depth's one (R,), kept apart so that each row's backward pass runs through its
+    own field only; per sample (R, S), the SDF terms'; each sample's copy of the twist
     increment (rho, phi), both (R, S, 3), from which they were computed; the rays (R,) the
     terms saw (`seen`, `geo`, as rays_seen's), and those whose measured surface point lies
     inside the bound at this pose (`inside`)."""
-    per_ray: torch.Tensor
+    colour: torch.Tensor
+    depth: torch.Tensor
     per_sample: torch.Tensor
     rho: torch.Tensor
     phi: torch.Tensor
@@ -978,9 +980,13 @@ class Linearised(NamedTuple):
     geo: torch.Tensor
     inside: torch.Tensor
 
+    def per_ray(self):
+        """The residuals of each ray (R, 4): colour's three, then depth's."""
+        return torch.cat([self.colour, self.depth[:, None]], -1)
+
     def residuals(self):
         """All residuals, detached (R * (4 + S),), whose squares sum to Eq. (11)."""
-        return torch.cat([self.per_ray.reshape(-1), self.per_sample.reshape(-1)]).detach()
+        return torch.cat([self.per_ray().reshape(-1), self.per_sample.reshape(-1)]).detach()
 
 
 def mean_scale(mask):
@@ -998,7 +1004,8 @@ def ray_mean_scale(mask):
 def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band, weights,
               noise=Config.depth_noise):
     """Eq. (11) as residuals whose squares sum to total_loss(loss_terms(...)), arguments as
-    loss_terms' -> per ray (R, 4), per sample (R, S). A sample is in one SDF band at most."""
+    loss_terms' -> colour's (R, 3), depth's (R,), per sample (R, S). A sample is in one SDF
+    band at most."""
     front, centre, tail = sample_masks(z_vals, depth_m, tr=tr, centre_band=centre_band)
     front = front & geo[:, None]  # (R, S)
     centre = centre & geo[:, None]
@@ -1012,9 +1019,7 @@ def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_
     band = (lam.sdf_centre ** 0.5 * ray_mean_scale(centre)
             + lam.sdf_tail ** 0.5 * ray_mean_scale(tail)) * w[:, None]
     sdf_band = (sdf * tr + z_vals - depth_m[:, None]) * band  # Eq. (10), both bands
-
-    per_ray = torch.cat([colour, depth[:, None]], -1)  # (R, 4)
-    return per_ray, free_space + sdf_band
+    return colour, depth, free_space + sdf_band
 
 
 # %%
@@ -1042,19 +1047,19 @@ def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
     inside, geo_here = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(),
                                  cfg.track_outlier)
     seen, geo = masks or (inside, geo_here)
-    per_ray, per_sample = residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo,
-                                    tr=cfg.tr, centre_band=cfg.centre_band,
-                                    weights=cfg.track_weights, noise=cfg.depth_noise)
-    return Linearised(per_ray, per_sample, rho, phi, seen, geo, inside)
+    colour, depth, per_sample = residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo,
+                                          tr=cfg.tr, centre_band=cfg.centre_band,
+                                          weights=cfg.track_weights, noise=cfg.depth_noise)
+    return Linearised(colour, depth, per_sample, rho, phi, seen, geo, inside)
 
 
 def jacobian(lin):
     """The residuals' Jacobian (R * (4 + S), 6) in Linearised.residuals' order, with respect to
     the twist (rho, phi) applied on the right of the pose."""
     rows = []
-    for k in range(lin.per_ray.shape[1]):  # a ray residual moves with all of its samples
-        grads = torch.autograd.grad(lin.per_ray[:, k].sum(), (lin.rho, lin.phi),
-                                    retain_graph=True)
+    ray_residuals = [*lin.colour.unbind(-1), lin.depth]  # (R,) each
+    for r in ray_residuals:  # a ray residual moves with all of its samples
+        grads = torch.autograd.grad(r.sum(), (lin.rho, lin.phi), retain_graph=True)
         rows.append(torch.cat(grads, -1).sum(1))  # (R, 6)
     grads = torch.autograd.grad(lin.per_sample.sum(), (lin.rho, lin.phi))
     per_ray = torch.stack(rows, 1).reshape(-1, 6)  # (R * 4, 6)

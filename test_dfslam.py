@@ -1148,7 +1148,7 @@ def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model
     scene, _, model = tiny_model
     cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, depth_noise=noise)
     lin = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
-    assert lin.per_ray.shape == (200, 4)
+    assert lin.per_ray().shape == (200, 4)
     assert lin.per_sample.shape == z.shape
 
     rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, T.expand(200, 4, 4))
@@ -1181,9 +1181,9 @@ def test_linearise_uses_the_rays_it_is_given_not_those_it_finds(tiny_model):
     half = torch.arange(200) < 100
     given = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, (half, half & found.geo))
     assert torch.equal(given.seen, half)
-    assert (given.per_ray[~half] == 0).all() and (given.per_sample[~half] == 0).all()
-    colour_half = found.per_ray[half, :3] * (200 / 100) ** 0.5  # a mean over half the rays
-    torch.testing.assert_close(given.per_ray[half, :3], colour_half)
+    assert (given.per_ray()[~half] == 0).all() and (given.per_sample[~half] == 0).all()
+    colour_half = found.colour[half] * (200 / 100) ** 0.5  # a mean over half the rays
+    torch.testing.assert_close(given.colour[half], colour_half)
 
 
 def central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h):
