@@ -605,16 +605,25 @@ def render_points(model, x, z_vals, *, beta, detach_color_weights, volume_render
     sdf, f_a = model.sdf_and_features(x.reshape(-1, 3))
     sdf = sdf.view(z_vals.shape)  # (R, S)
     f_a = f_a.view(*z_vals.shape, -1)  # (R, S, C)
+    rgb, depth = composite(model.color_decoder, sdf, f_a, z_vals, beta=beta,
+                           detach_color_weights=detach_color_weights,
+                           volume_rendering=volume_rendering)
+    return rgb, depth, sdf
 
+
+def composite(color_decoder, sdf, f_a, z_vals, *, beta, detach_color_weights,
+              volume_rendering=False):
+    """Colour (R, 3) and depth (R,) of rays from their samples' SDF (R, S) and appearance
+    features (R, S, C) at depths z_vals (R, S): Eq. (2)-(6)."""
     weights = sdf_to_weights(sdf, beta)
     depth = render_depth(weights, z_vals)
 
     w_c = weights.detach() if detach_color_weights else weights
     if volume_rendering:  # the ablation: decode every sample's colour, then composite
-        rgb = integrate_features(w_c, model.color_decoder(f_a))
+        rgb = integrate_features(w_c, color_decoder(f_a))
     else:
-        rgb = model.color_decoder(integrate_features(w_c, f_a))  # Eq. (6)
-    return rgb, depth, sdf
+        rgb = color_decoder(integrate_features(w_c, f_a))  # Eq. (6)
+    return rgb, depth
 
 
 def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
@@ -967,13 +976,17 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 class Linearised(NamedTuple):
     """Eq. (11)'s residuals at a pose, with what their Jacobian needs: per ray, colour's three
     (R, 3) and depth's one (R,), kept apart so that each row's backward pass runs through its
-    own field only; per sample (R, S), the SDF terms'; each sample's copy of the twist
-    increment (rho, phi), both (R, S, 3), from which they were computed; the rays (R,) the
+    own field only; per sample (R, S), the SDF terms'; the samples' SDF twice, (R, S) each:
+    `sdf_grid`, decoded from the grids at the moved points, and `sdf`, a detached copy that
+    the residuals were computed from (jacobian joins them); each sample's copy of the twist
+    increment (rho, phi), both (R, S, 3), from which the points were moved; the rays (R,) the
     terms saw (`seen`, `geo`, as rays_seen's), and those whose measured surface point lies
     inside the bound at this pose (`inside`)."""
     colour: torch.Tensor
     depth: torch.Tensor
     per_sample: torch.Tensor
+    sdf_grid: torch.Tensor
+    sdf: torch.Tensor
     rho: torch.Tensor
     phi: torch.Tensor
     seen: torch.Tensor
@@ -1039,9 +1052,12 @@ def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
     t = T[:3, 3]
     x = moved @ R.T + t  # world (R, S, 3)
 
-    rgb, depth, sdf = render_points(model, x, z_vals, beta=cfg.beta,
-                                    detach_color_weights=cfg.detach_color_weights,
-                                    volume_rendering=cfg.volume_rendering)
+    sdf_grid, f_a = model.sdf_and_features(x.reshape(-1, 3))
+    sdf_grid = sdf_grid.view(z_vals.shape)  # (R, S), back to the increments
+    sdf = sdf_grid.detach().requires_grad_()  # where the geometric rows meet the grids
+    rgb, depth = composite(model.color_decoder, sdf, f_a.view(*z_vals.shape, -1), z_vals,
+                           beta=cfg.beta, detach_color_weights=cfg.detach_color_weights,
+                           volume_rendering=cfg.volume_rendering)
     rays_o = t.expand(len(uv), 3)
     rays_d = d_cam @ R.T
     inside, geo_here = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(),
@@ -1050,20 +1066,34 @@ def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
     colour, depth, per_sample = residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo,
                                           tr=cfg.tr, centre_band=cfg.centre_band,
                                           weights=cfg.track_weights, noise=cfg.depth_noise)
-    return Linearised(colour, depth, per_sample, rho, phi, seen, geo, inside)
+    return Linearised(colour, depth, per_sample, sdf_grid, sdf, rho, phi, seen, geo, inside)
 
 
 def jacobian(lin):
     """The residuals' Jacobian (R * (4 + S), 6) in Linearised.residuals' order, with respect to
-    the twist (rho, phi) applied on the right of the pose."""
+    the twist (rho, phi) applied on the right of the pose.
+
+    Every route from a residual to the twist through the geometry passes through the samples'
+    SDF, and each sample's SDF moves with its own increment only. So one backward pass through
+    the geometry grids gives each sample's ds/d(rho, phi) (6,), and a residual's geometric part
+    is its derivative by the SDF (cheap: no grid lookup on the way) times those. What is left,
+    the colour residuals' way through the appearance features, takes a pass each."""
+    grads = torch.autograd.grad(lin.sdf_grid.sum(), (lin.rho, lin.phi), retain_graph=True)
+    per_sample_s = torch.cat(grads, -1)  # (R, S, 6)
+
+    def through_sdf(r):  # sum over samples of dr/ds_i ds_i/dxi_i -> per sample (R, S, 6)
+        (d_sdf,) = torch.autograd.grad(r.sum(), lin.sdf, retain_graph=True, allow_unused=True)
+        if d_sdf is None:  # r does not depend on the SDF (colour with detached weights)
+            return torch.zeros_like(per_sample_s)
+        return d_sdf[..., None] * per_sample_s
+
     rows = []
-    ray_residuals = [*lin.colour.unbind(-1), lin.depth]  # (R,) each
-    for r in ray_residuals:  # a ray residual moves with all of its samples
+    for r in lin.colour.unbind(-1):  # (R,) each: through the features and the SDF
         grads = torch.autograd.grad(r.sum(), (lin.rho, lin.phi), retain_graph=True)
-        rows.append(torch.cat(grads, -1).sum(1))  # (R, 6)
-    grads = torch.autograd.grad(lin.per_sample.sum(), (lin.rho, lin.phi))
+        rows.append((torch.cat(grads, -1) + through_sdf(r)).sum(1))  # (R, 6)
+    rows.append(through_sdf(lin.depth).sum(1))  # depth's: through the SDF alone
     per_ray = torch.stack(rows, 1).reshape(-1, 6)  # (R * 4, 6)
-    per_sample = torch.cat(grads, -1).reshape(-1, 6)  # (R * S, 6): a sample's own
+    per_sample = through_sdf(lin.per_sample).reshape(-1, 6)  # (R * S, 6): a sample's own
     return torch.cat([per_ray, per_sample])
 
 
@@ -1354,7 +1384,8 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
               {"params": decoders, "lr": cfg.map_lr_mlp},
               {"params": [rho], "lr": cfg.map_lr_trans},
               {"params": [phi], "lr": cfg.map_lr_rot}]
-    opt = torch.optim.Adam(groups, betas=cfg.map_betas)
+    fused = dev.type in ("cpu", "cuda")  # one pass over the ~10 M parameters, not ten
+    opt = torch.optim.Adam(groups, betas=cfg.map_betas, fused=fused)
 
     n = max(cfg.map_pixels // B, 1)  # rays a frame
     fid = torch.arange(B, device=dev).repeat_interleave(n)  # each ray's frame (R,)
@@ -1516,26 +1547,25 @@ def trilinear_stacked(grid, t, align_corners, split):
         pos = t * (n - 1)
     else:
         pos = (t * n - 0.5).clamp(torch.zeros_like(n), n - 1)
-    x, y, z = pos.unbind(-1)  # (P,) each
-    z0 = z.detach().floor().clamp(max=n_z - 2)  # the slice below each point (P,)
-
-    # Each point twice, in the slice below it and the one above, in grid_sample's units.
-    rows = torch.stack([z0, z0 + 1]) * n_y + y  # (2, P) rows of the stacked image
-    u = x.expand_as(rows) * (2 / (n_x - 1)) - 1
-    v = rows * (2 / (n_z * n_y - 1)) - 1
-    xy = torch.stack([u, v], -1)  # (2, P, 2)
 
     # The points in `split` batches (padded to a multiple of it), one image a batch.
     P = len(t)
-    xy = nnf.pad(xy, (0, 0, 0, -P % split))
-    xy = xy.view(2, split, -1, 2).transpose(0, 1)  # (split, 2, P / split, 2)
+    pos = nnf.pad(pos, (0, 0, 0, -P % split))  # (P', 3)
+    x, y, z = pos.t().reshape(3, split, -1)  # (split, P' / split) each
+    z0 = z.detach().floor().clamp(max=n_z - 2)  # the slice below each point
+
+    # Each point twice, in the slice below it and the one above, in grid_sample's units.
+    rows = torch.stack([z0, z0 + 1], 1) * n_y + y[:, None]  # (split, 2, P' / split)
+    u = x[:, None].expand_as(rows) * (2 / (n_x - 1)) - 1
+    v = rows * (2 / (n_z * n_y - 1)) - 1
+    xy = torch.stack([u, v], -1)  # (split, 2, P' / split, 2)
     image = grid.view(1, C, n_z * n_y, n_x)  # a view: no copy
     image = image.expand(split, -1, -1, -1)  # (split, C, D H, W), still a view
-    values = nnf.grid_sample(image, xy, align_corners=True)  # (split, C, 2, P / split)
+    values = nnf.grid_sample(image, xy, align_corners=True)  # (split, C, 2, P' / split)
 
-    values = values.permute(2, 1, 0, 3).reshape(2, C, -1)[:, :, :P]  # (2, C, P)
-    below, above = values.unbind()  # (C, P) each
-    return torch.lerp(below, above, z - z0).t()  # (P, C)
+    below, above = values.unbind(2)  # (split, C, P' / split) each
+    blended = torch.lerp(below, above, (z - z0)[:, None])  # (split, C, P' / split)
+    return blended.transpose(1, 2).reshape(-1, C)[:P]  # (P, C)
 
 
 def cpu_lookup(split):

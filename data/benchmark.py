@@ -68,7 +68,8 @@ def hot_path(df, args):
 
     colour, depth = frames[1]
     T = poses[1]
-    lm = df.dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)
+    T_guess = poses[0]  # frame 1's start without a velocity: frame 0's pose
+    lm = df.dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)  # every step taken
     adam = df.dataclasses.replace(cfg, tracker="adam")
 
     def lm_start():  # the frame's start alone: draw the rays, linearise
@@ -80,18 +81,21 @@ def hot_path(df, args):
         for _ in df.lm_steps(model, lm, scene.K, colour, depth, T, gen, 1):
             pass
 
-    def adam_iter():
-        for _ in df.track_steps(model, adam, scene.K, colour, depth, T, gen, 1):
-            pass
+    def lm_frame():
+        df.track(model, lm, scene.K, colour, depth, T_guess, gen)
 
-    def map_iter():
-        df.map_window(model, cfg, scene.K, keyframes, gen, iters=1, n_fixed=1)
+    def adam_frame():
+        df.track(model, adam, scene.K, colour, depth, T_guess, gen)
+
+    def map_call():
+        df.map_window(model, cfg, scene.K, keyframes, gen, iters=cfg.map_iters, n_fixed=1)
 
     return {
-        "LM start (draw + linearise)": lm_start,
-        "LM start + one step": lm_step,
-        "Adam tracking iteration": adam_iter,
-        f"mapping iteration ({args.window} keyframes)": map_iter,
+        "LM start (draw + linearise)": (lm_start, 1),
+        "LM start + one step": (lm_step, 1),
+        f"LM tracking frame ({cfg.lm_iters} steps), a step": (lm_frame, cfg.lm_iters),
+        f"Adam tracking frame ({cfg.track_iters} its), an it": (adam_frame, cfg.track_iters),
+        f"mapping ({cfg.map_iters} its, {args.window} kf), an it": (map_call, cfg.map_iters),
     }
 
 
@@ -105,7 +109,7 @@ def main():
     p.add_argument("--lookup-split", type=int, default=2)
     p.add_argument("--fit", type=int, default=30, help="mapping iterations on frame 0 first")
     p.add_argument("--window", type=int, default=5, help="keyframes in the mapping window")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--profile", action="store_true", help="print a profile by operator")
     p.add_argument("--rows", type=int, default=18, help="operators in each profile")
     args = p.parse_args()
@@ -113,33 +117,36 @@ def main():
     codes = [hot_path(load_code(path, f"dfslam_{k}"), args) for k, path in enumerate(args.code)]
     times = [{name: [] for name in fns} for fns in codes]
     for fns in codes:  # warm up
-        for fn in fns.values():
+        for fn, _ in fns.values():
             fn()
     for _ in range(args.repeats):  # interleaved: each copy meets the machine's moods alike
         for fns, spent in zip(codes, times):
-            for name, fn in fns.items():
+            for name, (fn, count) in fns.items():
                 t0 = time.perf_counter()
                 fn()
-                spent[name].append(1e3 * (time.perf_counter() - t0))
+                spent[name].append(1e3 * (time.perf_counter() - t0) / count)
 
-    print(f"\nmedians of {args.repeats} runs, ms" + (" (copy 0 | copy 1 ... | ratio 0 / last)"
-                                                    if len(codes) > 1 else ""))
+    several = len(codes) > 1
+    print(f"\nms: the median of {args.repeats} runs (the fastest)"
+          + (": copy 0 | copy 1 ... | median ratio 0 / last" if several else ""))
     names = list(codes[0])
-    rows = {name: [statistics.median(spent[name]) for spent in times] for name in names}
+    rows = {name: [(statistics.median(spent[name]), min(spent[name])) for spent in times]
+            for name in names}
     start, both = names[0], names[1]
-    rows["LM step (the difference)"] = [b - a for a, b in zip(rows[start], rows[both])]
-    for name, meds in rows.items():
-        cells = " | ".join(f"{m:8.1f}" for m in meds)
-        ratio = f"  x{meds[0] / meds[-1]:.2f}" if len(meds) > 1 else ""
-        print(f"{name:40s} {cells}{ratio}")
+    rows["LM one step (the difference)"] = [(b[0] - a[0], b[1] - a[1])
+                                            for a, b in zip(rows[start], rows[both])]
+    for name, cells in rows.items():
+        text = " | ".join(f"{med:7.1f} ({low:6.1f})" for med, low in cells)
+        ratio = f"  x{cells[0][0] / cells[-1][0]:.2f}" if several else ""
+        print(f"{name:44s} {text}{ratio}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
     print(f"peak memory (RSS, the whole process) {peak:.2f} GiB")
 
     if args.profile:
         for k, fns in enumerate(codes):
-            for name in (both, names[-1]):
-                print(f"\n## copy {k}, {name}: operators by their own time\n")
-                print(profile_table(fns[name], args.rows))
+            for name in (names[2], names[-1]):
+                print(f"\n## copy {k}, {name.split(',')[0]}: operators by their own time\n")
+                print(profile_table(fns[name][0], args.rows))
 
 
 if __name__ == "__main__":
