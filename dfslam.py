@@ -138,7 +138,7 @@ class Config:
     track_betas: tuple = (0.5, 0.999)  # authors: Adam betas for the pose
     track_outlier: float = 10.0  # authors: depth/SDF terms skip rays > 10 x median depth error
     tracker: str = "lm"  # ours: Levenberg-Marquardt on the loss's residuals; "adam": authors'
-    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~3 Adam iterations' time
+    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~1.7 Adam iterations' time
     lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a rejected step, /10 kept
     lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
     lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (trust region)
@@ -950,10 +950,14 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 # $\partial x / \partial \rho = \mathbf{R}$ and
 # $\partial x / \partial \phi = -\mathbf{R}[p]_\times$.
 # Each residual depends on the samples of one ray only, and each SDF residual on one sample only,
-# so giving every sample its own copy of the increment and back-propagating once per ray
-# residual (colour's three, depth's one) and once for all SDF residuals yields every row. With the
-# colour weights detached (the authors'), colour's rows see the features only, as Adam's gradient
-# does.
+# so every sample gets its own copy of the increment, and a backward pass yields a row per ray
+# (or per sample) at once. The passes are what it costs, so they are few: every route from a
+# residual to the pose through the geometry runs through the samples' SDF $s_i$, each moved by
+# its own copy alone, so one pass through the geometry grids gives every $\partial s_i /
+# \partial \xi$, and the depth and SDF rows are their (cheap) derivatives by $s_i$ times those.
+# Colour's three rows take a pass each through the appearance grids: four passes in all (a test
+# counts them). With the colour weights detached (the authors'), colour's rows see the features
+# only, as Adam's gradient does.
 # The depth-noise weights (`depth_noise`, Eq. (11)'s cell) scale a ray's depth and SDF rows; they
 # depend on the measured depth and the rays seen only, so they too stay fixed for the frame.
 #

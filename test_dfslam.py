@@ -1222,6 +1222,30 @@ def test_the_jacobian_is_the_residuals_derivative_along_each_twist_axis(tiny_mod
     assert (detached[colour] - J[colour]).norm() > 0.1 * J[colour].norm()
 
 
+@pytest.mark.parametrize("detached", [True, False])
+def test_the_jacobian_passes_once_through_geometry_and_once_a_colour_through_appearance(
+        tiny_model, monkeypatch, detached):
+    """Every geometric route from a residual to the twist runs through the samples' SDF, so one
+    backward pass through the geometry grids serves the depth and SDF rows (and colour's way
+    through the weights, when they are not detached); colour's three rows take a pass each
+    through the appearance grids, and none through the other field."""
+    scene, _, model = tiny_model
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, detach_color_weights=detached)
+    passes = {"geo": 0, "app": 0}
+    for name in passes:
+        field = getattr(model, name)
+
+        def counted(x, forward=field.forward, name=name):
+            features = forward(x)
+            features.register_hook(lambda grad: passes.__setitem__(name, passes[name] + 1))
+            return features
+        monkeypatch.setattr(field, "forward", counted)
+    lin = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
+    assert passes == {"geo": 0, "app": 0}
+    dfslam.jacobian(lin)
+    assert passes == {"geo": 1, "app": 3}
+
+
 @pytest.fixture(scope="module")
 def frame0_map(tiny_model):
     """tiny_model's map fitted 100 iterations more to frame 0 at its true pose (a few seconds):
@@ -1999,6 +2023,24 @@ def test_stacked_lookup_equals_trilinear_with_gradients_on_any_thread_count(thre
         torch.testing.assert_close(fast, slow)
     for a, b in zip(many, one):
         assert torch.equal(a, b)  # float32: the same bits
+
+
+def test_the_benchmark_prints_each_hot_path_step_side_by_side(capsys):
+    """data/benchmark.py on data/tiny, two copies of this file: a row for each step it times,
+    each copy's median and fastest run in ms and their ratio, and the peak memory."""
+    benchmark = data_script("benchmark")
+    here = os.path.join(HERE, "dfslam.py")
+    benchmark.main(["--scene", TINY, "--code", here, here, "--fit", "1", "--window", "2",
+                    "--repeats", "1"])
+    out = capsys.readouterr().out
+    for row in ["LM start (draw + linearise)", "LM tracking frame", "Adam tracking frame",
+                "mapping (", "LM one step (the difference)"]:
+        line = next(line for line in out.splitlines() if line.startswith(row))
+        numbers = [float(n) for n in re.findall(r"-?\d+\.\d+", line.split(")", 1)[-1])]
+        if row != "LM one step (the difference)":  # a difference of two: may be < 0
+            assert all(n > 0 for n in numbers[:-1]), line
+        assert re.search(r"x\d+\.\d\d$", line), line  # the ratio of the two medians
+    assert re.search(r"peak memory .* \d+\.\d\d GiB", out)
 
 
 def test_a_cpu_run_uses_the_stacked_lookup_and_the_model_the_paper_lookup(spy, tmp_path):

@@ -99,7 +99,7 @@ def hot_path(df, args):
     }
 
 
-def main():
+def main(argv=None):
     here = os.path.dirname(os.path.abspath(__file__))
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="data/room0_synth")
@@ -112,7 +112,7 @@ def main():
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--profile", action="store_true", help="print a profile by operator")
     p.add_argument("--rows", type=int, default=18, help="operators in each profile")
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     codes = [hot_path(load_code(path, f"dfslam_{k}"), args) for k, path in enumerate(args.code)]
     times = [{name: [] for name in fns} for fns in codes]
