@@ -2034,7 +2034,7 @@ def test_the_benchmark_prints_each_hot_path_step_side_by_side(capsys):
                     "--repeats", "1"])
     out = capsys.readouterr().out
     for row in ["LM start (draw + linearise)", "LM tracking frame", "Adam tracking frame",
-                "mapping (", "LM one step (the difference)"]:
+                "mapping (", "mapping frame 0", "LM one step (the difference)"]:
         line = next(line for line in out.splitlines() if line.startswith(row))
         numbers = [float(n) for n in re.findall(r"-?\d+\.\d+", line.split(")", 1)[-1])]
         if row != "LM one step (the difference)":  # a difference of two: may be < 0

@@ -90,12 +90,16 @@ def hot_path(df, args):
     def map_call():
         df.map_window(model, cfg, scene.K, keyframes, gen, iters=cfg.map_iters, n_fixed=1)
 
+    def map_first():  # as frame 0's 1000 iterations: one frame, its pose held
+        df.map_window(model, cfg, scene.K, keyframes[:1], gen, iters=cfg.map_iters, n_fixed=1)
+
     return {
         "LM start (draw + linearise)": (lm_start, 1),
         "LM start + one step": (lm_step, 1),
         f"LM tracking frame ({cfg.lm_iters} steps), a step": (lm_frame, cfg.lm_iters),
         f"Adam tracking frame ({cfg.track_iters} its), an it": (adam_frame, cfg.track_iters),
         f"mapping ({cfg.map_iters} its, {args.window} kf), an it": (map_call, cfg.map_iters),
+        "mapping frame 0 (its pose held), an it": (map_first, cfg.map_iters),
     }
 
 
@@ -144,7 +148,7 @@ def main(argv=None):
 
     if args.profile:
         for k, fns in enumerate(codes):
-            for name in (names[2], names[-1]):
+            for name in (names[2], names[4]):  # a tracking frame, a mapping iteration
                 print(f"\n## copy {k}, {name.split(',')[0]}: operators by their own time\n")
                 print(profile_table(fns[name][0], args.rows))
 
