@@ -138,7 +138,7 @@ class Config:
     track_betas: tuple = (0.5, 0.999)  # authors: Adam betas for the pose
     track_outlier: float = 10.0  # authors: depth/SDF terms skip rays > 10 x median depth error
     tracker: str = "lm"  # ours: Levenberg-Marquardt on the loss's residuals; "adam": authors'
-    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~1.7 Adam iterations' time
+    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~2 Adam iterations' time
     lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a rejected step, /10 kept
     lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
     lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (trust region)
@@ -1388,7 +1388,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
               {"params": decoders, "lr": cfg.map_lr_mlp},
               {"params": [rho], "lr": cfg.map_lr_trans},
               {"params": [phi], "lr": cfg.map_lr_rot}]
-    fused = dev.type in ("cpu", "cuda")  # one pass over the ~10 M parameters, not ten
+    fused = dev.type in ("cpu", "cuda")  # a step in one pass over the ~10 M parameters
     opt = torch.optim.Adam(groups, betas=cfg.map_betas, fused=fused)
 
     n = max(cfg.map_pixels // B, 1)  # rays a frame
