@@ -8,13 +8,16 @@ Adam iteration), ms a mapping iteration, and peak memory, with a profile by oper
     python data/benchmark.py --code /tmp/old/dfslam.py dfslam.py   # two copies side by side
 
 Each step is timed on a map fitted briefly to frame 0 (`--fit` iterations; a step's cost does not
-depend on how well the map fits), from frame 1's ground-truth pose, a window of `--window`
-keyframes for mapping; the median of `--repeats` runs of each is printed, and with `--profile`
-the operators that took the most time in one of each. Time it alone: two torch processes on two
-cores slow each other many times over. The seconds a frame of the whole loop are the README's
-Table 5 command's (its steps.txt).
+depend on how well the map fits), frame 1 tracked from frame 0's pose (or, for a single step, its
+own), a window of `--window` keyframes for mapping. Each copy of dfslam.py given to `--code` runs
+every step once a round, the copies in turn, so that a machine whose speed drifts meets them
+alike; printed: the median of `--repeats` rounds, the fastest, and the ratio of the medians;
+with `--profile`, the operators one tracking frame and one mapping iteration spend their time
+in. Time it alone: two torch processes on two cores slow each other many times over. The
+seconds a frame of the whole loop are the README's Table 5 command's (its steps.txt).
 """
 import argparse
+import dataclasses
 import importlib.util
 import os
 import resource
@@ -69,8 +72,8 @@ def hot_path(df, args):
     colour, depth = frames[1]
     T = poses[1]
     T_guess = poses[0]  # frame 1's start without a velocity: frame 0's pose
-    lm = df.dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)  # every step taken
-    adam = df.dataclasses.replace(cfg, tracker="adam")
+    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)  # every step taken
+    adam = dataclasses.replace(cfg, tracker="adam")
 
     def lm_start():  # the frame's start alone: draw the rays, linearise
         steps = df.lm_steps(model, lm, scene.K, colour, depth, T, gen, 1)
