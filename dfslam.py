@@ -5,13 +5,16 @@ Paper: "DF-SLAM: Dictionary Factors Representation for High-Fidelity Neural Impl
 SLAM System" (Wei et al., arXiv 2404.17876). Equations are numbered (1)-(12) in the order they
 appear in the paper.
 
-Included: factor grids (multi-level basis grids tiled over the scene x a coefficient grid, for
-geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and feature-
-integration colour rendering, the four losses, constant-velocity tracking, windowed keyframe
-mapping with joint pose refinement; then a faster CPU lookup, the scene reader (one layout:
-data/prepare_*.py convert other datasets), the trajectory, the mesh and re-rendered views,
-figures of the method at work drawn from the run's own map (matplotlib's Figure API, headless),
-and the command line. Ground-truth mesh evaluation is data/evaluate.py.
+Included, in the paper's order: factor grids (multi-level basis grids tiled over the scene x a
+coefficient grid, for geometry and for appearance), the decoders, TSDF-to-weight conversion,
+depth and feature-integration colour rendering, the four losses, constant-velocity tracking,
+windowed keyframe mapping with joint pose refinement; what this reference adds, marked as ours
+where it comes: a Levenberg-Marquardt tracker beside the authors' Adam, a faster CPU lookup.
+Then what the command needs: the scene reader (one layout: data/prepare_*.py convert other datasets), the
+run's trajectories, metrics and map, and the command line.
+Beside it in data/, reading a run's folder through this file's functions: the mesh and the
+re-rendered views (data/reconstruct.py), the figures of the method at work (data/figures.py),
+the evaluation against ground truth that runs both (data/evaluate.py), the benchmark.
 Left out: the authors' two processes (they strictly alternate: one loop is the same algorithm),
 a GUI, custom CUDA.
 
@@ -20,6 +23,7 @@ intrinsics (fx, fy, cx, cy); measured colour and depth are `colour`, `depth` (im
 `rgb_m`, `depth_m` (rays). Poses: camera-to-world 4x4, OpenCV axes (x right, y down, z forward).
 
     python dfslam.py --scene data/tiny
+    python data/evaluate.py out/tiny
 """
 import argparse
 import dataclasses
@@ -39,10 +43,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as nnf
-from matplotlib.collections import LineCollection
-from matplotlib.figure import Figure
 from scipy.spatial.transform import Rotation
-from skimage import measure
 
 
 # %% [markdown]
@@ -50,9 +51,13 @@ from skimage import measure
 #
 # This notebook is `dfslam.py` itself, opened by Jupytext: the file is the program, and its
 # `# %% [markdown]` cells are these notes. It follows the paper's order: the scene representation
-# (Sec. 3.1), feature integration rendering (Sec. 3.2), the losses, tracking and mapping (Sec. 3.3),
-# then what a run needs around the method: a faster CPU lookup, the scene reader, the trajectory,
-# reconstruction, figures of the method at work, and the command line.
+# (Sec. 3.1), feature integration rendering (Sec. 3.2), the losses, tracking and mapping (Sec. 3.3).
+# What this reference adds to the paper is marked as ours where it comes: the Levenberg-Marquardt
+# tracker (beside the authors' Adam, in Sec. 3.3) and, after the loop, a faster CPU lookup. Then
+# what a run needs around the method: the scene reader, the trajectory, and the command line.
+# What is not the method lives beside this file in `data/`:
+# the mesh and the re-rendered views (`reconstruct.py`), figures of the method at work drawn from
+# a run's map (`figures.py`), and the evaluation that runs both (`evaluate.py`).
 #
 # Each section opens with the paper's equations, numbered as the paper numbers them, and then the
 # code; the line that computes an equation carries `# Eq. (k)`. The cells only define functions:
@@ -161,7 +166,7 @@ class Config:
     covis_near: float = 0.8  # authors: the nearest point, a fraction of the measured depth
     covis_behind: float = 0.5  # authors: metres behind the measured depth
     covis_margin: int = 20  # authors: image border (px) a projection must clear
-    # -- reconstruction and evaluation (authors' meshing; the field's evaluation protocol)
+    # -- reconstruction and evaluation (read by data/: the authors' meshing; the field's protocol)
     mesh_voxel: float = 0.01  # authors (Replica): marching-cubes grid spacing (m)
     mesh_samples: int = 200_000  # NICE-SLAM protocol: surface samples per mesh for acc / comp
     comp_threshold: float = 0.05  # NICE-SLAM protocol: completion ratio counts gt within 5 cm
@@ -343,6 +348,7 @@ def dct_atoms(channels, reso):
     atoms give every channel a gradient at once; zeros would give none, noise a noisy map."""
     p = int(channels ** (1 / 3) + 1)  # 1-D atoms per axis
     n = torch.arange(reso)
+
     waves = [torch.cos(n * k * math.pi / p) for k in range(p)]
     atoms_1d = [waves[0]] + [w - w.mean() for w in waves[1:]]
 
@@ -886,6 +892,7 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
     detached; nothing when no valid depth lies clear of the border."""
     H, W = depth.shape
     e = cfg.track_edge // cfg.downscale
+
     usable = depth > 0
     inner = usable[e:H - e, e:W - e]
     frac = inner.float().mean().item()  # once a frame, not per iteration
@@ -1051,6 +1058,7 @@ def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
 
     rho = torch.zeros_like(p, requires_grad=True)
     phi = torch.zeros_like(p, requires_grad=True)
+
     moved = p + rho + torch.linalg.cross(phi, p, dim=-1)
     R = T[:3, :3]
     t = T[:3, 3]
@@ -1164,6 +1172,7 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         n_seen = lin.seen.sum().item()
         if not n_seen:
             return
+
         r = lin.residuals()
         loss = r.square().sum()
         J = None
@@ -1185,6 +1194,7 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
             r_new = trial.residuals()
             loss_new = r_new.square().sum()
             kept_in_bound = (trial.inside & lin.seen).sum().item()
+
             if loss_new < loss and kept_in_bound >= cfg.lm_keep_seen * n_seen:  # kept
                 T = T_new
                 lin = trial
@@ -1245,6 +1255,7 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
         iters = cfg.track_iters
     best_loss = torch.tensor(float("inf"), device=depth.device)
     best_T = T_init
+
     n_steps = 0
 
     # Keep the lowest-loss pose, on the device: no host sync per iteration.
@@ -1348,6 +1359,7 @@ def choose_window(cfg, K, keyframes, frame, gen):
                            near=cfg.covis_near, behind=cfg.covis_behind)
     H, W = frame.depth.shape
     kf_poses = torch.stack([kf.c2w for kf in keyframes])  # (B, 4, 4)
+
     overlap = covisibility(pts, kf_poses, K, H, W, cfg.covis_margin)
     return overlap, select_window(overlap, cfg.map_window)
 
@@ -1370,6 +1382,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     colours = torch.stack([f.colour for f in frames])  # (B, H, W, 3) uint8
     depths = torch.stack([f.depth_metres() for f in frames])  # (B, H, W) metres
     c2w = torch.stack([f.c2w for f in frames])  # (B, 4, 4)
+
     B = len(frames)
     dev = c2w.device
     valid = depths > 0  # (B, H, W)
@@ -1403,6 +1416,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
         depth_m = depths[fid, v, u]  # (R,)
         loss, _ = frame_loss(model, cfg, K, uv, T[fid], rgb_m, depth_m, gen,
                              weights=cfg.map_weights, outlier=float("inf"))
+
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -1475,6 +1489,7 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
         if n > 0:
             T = initial_pose(poses[-1:] if why else poses)  # why: the last frame's
             why = untracked(model.geo.bound, cfg, K, depth, T)
+
         if n > 0 and not why:
             T, track_loss = track(model, cfg, K, colour, depth, T, gen, track_iters(cfg, n))
             if track_loss is None:  # none of the drawn rays was seen
@@ -1667,6 +1682,7 @@ def read_meta(path):
     except (ValueError, TypeError) as e:
         raise InputError(f"{path}: not JSON, or 'bound' is not [[xmin, xmax], [ymin, ymax], "
                          f"[zmin, zmax]] ({e})") from None
+
     extra = sorted(set(meta) - {*REPLICA_CAMERA, "bound", "config"})
     need(not extra, f"{path}: keys are {list(REPLICA_CAMERA)}, 'bound' and 'config', not {extra}")
     return meta
@@ -1736,6 +1752,7 @@ def read_frame(scene, i):
         depth = iio.imread(scene.depth_paths[i])
     except Exception as e:  # imageio raises many kinds; name the file, not the library
         raise InputError(f"{colour_path} / {scene.depth_paths[i]}: unreadable ({e})")
+
     colour = colour.astype(np.float32) / 255
     depth = depth.astype(np.float32) / scene.depth_scale
 
@@ -1763,6 +1780,7 @@ def estimate_bound(depth, K, T0, margin):
     rays_o, rays_d = pixel_rays(uv, K, c2w)
     surface = rays_o + depth[v, u, None] * rays_d  # (P, 3)
     pts = torch.cat([rays_o[:1], surface]).numpy()  # and the camera
+
     lo = pts.min(0) - margin
     hi = pts.max(0) + margin
     bound = np.stack([lo, hi], 1).astype(np.float64)  # float32 would print -2.180000066757202
@@ -1781,6 +1799,7 @@ def prepare_scene(scene, cfg, log=print):
     K = (fx / s, fy / s, cx, cy)
     H = (scene.H - 2 * e) // s
     W = (scene.W - 2 * e) // s
+
     scene = scene._replace(crop=e, downscale=s, H=H, W=W, K=K)
 
     name = scene.name
@@ -1862,1105 +1881,6 @@ def step_line(n, step, dist_cm):
 STEPS_HEADER = "# frame track_loss track_ms map_loss map_ms dist_cm\n"
 
 
-def read_steps(path):
-    """A run's steps.txt -> a dict of its columns (N,), nan where a step did not run."""
-    table = read_table(path)
-    names = STEPS_HEADER[2:].split()
-    return {name: table[:, k] for k, name in enumerate(names)}
-
-
-# %% [markdown]
-# ## Reconstruction: mesh, culling, re-rendered views
-#
-# After the loop: marching cubes of $s$ at `mesh_voxel`, coloured by the colour decoder, with the
-# faces no input frame saw removed (the authors' culling); every `eval_every`-th input view
-# re-rendered at its estimated pose for depth L1 and PSNR, a few drawn; the trajectory from above.
-
-
-# %%
-def extract_mesh(model, bound, voxel, chunk):
-    """Marching cubes of the SDF at `voxel` spacing inside bound (3, 2), one x-slice at a time ->
-    verts (V, 3), faces (F, 3), vertex colours (V, 3) uint8 decoded from f_a(v)."""
-    dev = next(model.parameters()).device
-    axes = []
-    for lo, hi in bound:
-        axes.append(torch.arange(lo, hi + 1e-9, voxel, dtype=torch.float32))
-    yz = torch.cartesian_prod(axes[1], axes[2])  # (Y Z, 2)
-    with torch.no_grad():
-        slices = []
-        for x in axes[0]:
-            xs = x.expand(len(yz), 1)
-            points = torch.cat([xs, yz], 1).to(dev)  # (Y Z, 3)
-            sdf_x = model.sdf(points).cpu().numpy()
-            slices.append(sdf_x.reshape(len(axes[1]), -1))  # (Y, Z)
-        sdf = np.stack(slices)  # (X, Y, Z)
-        if not sdf.min() < 0 < sdf.max():  # no surface inside the bound
-            verts = np.zeros((0, 3))
-            faces = np.zeros((0, 3), np.int64)
-            colours = np.zeros((0, 3), np.uint8)
-            return verts, faces, colours
-
-        verts, faces = measure.marching_cubes(sdf, 0.0, spacing=(voxel,) * 3)[:2]  # outward
-        verts += [a[0].item() for a in axes]
-        rgb = []
-        for p in torch.from_numpy(verts).float().split(chunk):
-            f_a = model.app(p.to(dev))
-            rgb.append(model.color_decoder(f_a).cpu())
-        rgb = torch.cat(rgb)  # (V, 3)
-    return verts, faces, (rgb.numpy() * 255).round().astype(np.uint8)
-
-
-def cull_unseen(verts, faces, views, K, tr):
-    """Faces with a vertex some view (c2w (4, 4), depth (H, W)) saw in front, inside the image and
-    at most tr behind the depth (authors' culling) -> kept vertex ids, faces re-indexed."""
-    fx, fy, cx, cy = K
-    seen = np.zeros(len(verts), bool)  # (V,) seen by any view yet
-
-    for c2w, depth in views:
-        H, W = depth.shape
-        p = (verts - c2w[:3, 3]) @ c2w[:3, :3]  # camera coordinates (V, 3)
-        z = np.maximum(p[:, 2], 1e-6)
-        u = np.round(fx * p[:, 0] / z + cx)
-        v = np.round(fy * p[:, 1] / z + cy)
-        in_front = p[:, 2] > 0
-        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        ok = in_front & inside
-        rows = v.clip(0, H - 1).astype(int)
-        cols = u.clip(0, W - 1).astype(int)
-        d = np.where(ok, depth[rows, cols], 0)  # (V,) the depth measured there
-        seen |= ok & (d > 0) & (d + tr >= p[:, 2])
-
-    used, remap = np.unique(faces[seen[faces].any(1)], return_inverse=True)
-    return used, remap.reshape(-1, 3)
-
-
-# %%
-def write_ply(path, verts, faces, colours=None):
-    """Binary little-endian PLY: float x y z, uchar red green blue (if colours), triangles."""
-    names = ["x", "y", "z"]
-    fields = [("xyz", "<f4", 3)]
-    if colours is not None:
-        names += ["red", "green", "blue"]
-        fields += [("rgb", "u1", 3)]
-    v = np.zeros(len(verts), fields)
-    v["xyz"] = verts
-    if colours is not None:
-        v["rgb"] = colours
-    f = np.zeros(len(faces), [("n", "u1"), ("idx", "<i4", 3)])
-    f["n"] = 3
-    f["idx"] = faces
-
-    props = "".join(f"property {'float' if k < 3 else 'uchar'} {name}\n"
-                    for k, name in enumerate(names))
-    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n{props}"
-              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
-    with open(path, "wb") as out:
-        out.write(header.encode())
-        out.write(v.tobytes() + f.tobytes())
-
-
-PLY_TYPES = dict(  # PLY's type names; numpy's own (int8, float32, ...) are allowed too
-    char="i1",
-    uchar="u1",
-    short="i2",
-    ushort="u2",
-    int="i4",
-    uint="u4",
-    float="f4",
-    double="f8",
-)
-
-
-def ply_dtype(name):
-    """A PLY property type -> a little-endian numpy type string."""
-    if name in PLY_TYPES:
-        return "<" + PLY_TYPES[name]
-    return "<" + np.dtype(name).str[1:]
-
-
-def read_ply(path):
-    """Vertices (V, 3), triangles (F, 3), colours (V, 3) or None of a binary little-endian PLY
-    (a vertex element of scalar properties, then a face element of one list property)."""
-    try:
-        with open(path, "rb") as fh:
-            head, _, body = fh.read().partition(b"end_header\n")
-    except OSError as e:
-        raise InputError(f"{path}: {e.strerror}") from None
-    words = [line.split() for line in head.decode("ascii", "replace").splitlines()]
-    need(["format", "binary_little_endian", "1.0"] in words,
-         f"{path}: not a binary little-endian PLY (MeshLab can convert it)")
-    try:
-        counts = {w[1]: int(w[2]) for w in words if w[:1] == ["element"]}
-        props = [w[1:] for w in words if w[:1] == ["property"]]
-        vertex_type = [(name, ply_dtype(kind)) for kind, name in props[:-1]]
-        count_type, index_type = props[-1][1], props[-1][2]  # 'list uchar int vertex_indices'
-        face_type = [("n", ply_dtype(count_type)), ("i", ply_dtype(index_type), 3)]
-        v = np.frombuffer(body, vertex_type, counts["vertex"])
-        f = np.frombuffer(body, face_type, counts["face"], v.nbytes)["i"]
-    except (KeyError, IndexError, TypeError, ValueError) as e:
-        raise InputError(f"{path}: not a triangle mesh this reader knows ({e})") from None
-
-    verts = np.stack([v[c] for c in "xyz"], 1).astype(float)
-    colours = None
-    if "red" in v.dtype.names:
-        colours = np.stack([v[c] for c in ("red", "green", "blue")], 1)
-    return verts, f.astype(np.int64), colours
-
-
-# %%
-def render_image(model, cfg, K, c2w, depth, gen):
-    """Render every pixel with measured depth of one view -> colour (H, W, 3), depth (H, W)."""
-    v, u = torch.nonzero(depth > 0, as_tuple=True)
-    rgb = depth.new_zeros(*depth.shape, 3)
-    d_hat = torch.zeros_like(depth)
-
-    with torch.no_grad():
-        for k in torch.arange(len(u), device=depth.device).split(cfg.render_chunk):
-            uv = torch.stack([u[k], v[k]], -1)  # (R, 2)
-            c2w_k = c2w.expand(len(k), 4, 4)
-            rays_o, rays_d = pixel_rays(uv.float(), K, c2w_k)
-            depth_m = depth[v[k], u[k]]
-            rgb_k, d_k, _, _ = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
-            rgb[v[k], u[k]] = rgb_k
-            d_hat[v[k], u[k]] = d_k
-    return rgb, d_hat
-
-
-def save_figure(fig, path, dpi):
-    """A matplotlib Figure as a PNG, with neither a timestamp nor a version in its metadata:
-    the same figure, the same bytes."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=dpi, metadata={"Software": None})
-
-
-def show_image(fig, ax, image, title, **style):
-    """An image on ax without pixel ticks; a colour bar beside it unless it is RGB."""
-    shown = ax.imshow(image, **style)
-    ax.set_title(title, fontsize=10)
-    ax.set_axis_off()
-    if image.ndim == 2:
-        fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
-
-
-# %%
-def draw_view(colour, rgb, depth, d_hat, tr, frame):
-    """Input | rendered | error of one view (numpy: colour, rgb (H, W, 3) in [0, 1], depth,
-    d_hat (H, W) metres) -> a Figure: colour above, depth below (viridis, in metres, both on
-    one scale), the depth error in cm up to 2 tr."""
-    valid = depth > 0
-    far = depth.max()
-    depth_shown = np.where(valid, depth, np.nan)  # no depth: blank, not 0 m
-    d_hat_shown = np.where(valid, d_hat, np.nan)
-    colour_error = np.abs(rgb - colour).mean(-1)  # (H, W)
-    depth_error = 100 * np.abs(d_hat_shown - depth_shown)  # (H, W) cm
-
-    fig = Figure(figsize=(11, 5.6), layout="constrained")
-    axes = fig.subplots(2, 3)
-
-    show_image(fig, axes[0, 0], np.clip(colour, 0, 1), "input colour")
-    show_image(fig, axes[0, 1], np.clip(rgb, 0, 1), "rendered colour, Eq. (6)")
-    show_image(fig, axes[0, 2], colour_error, "|colour error| (mean of R, G, B)",
-               cmap="viridis", vmin=0, vmax=0.25)
-
-    depth_scale = dict(cmap="viridis", vmin=0, vmax=far)
-    show_image(fig, axes[1, 0], depth_shown, "input depth [m]", **depth_scale)
-    show_image(fig, axes[1, 1], d_hat_shown, "rendered depth [m], Eq. (4)", **depth_scale)
-    show_image(fig, axes[1, 2], depth_error, "|depth error| [cm]",
-               cmap="viridis", vmin=0, vmax=200 * tr)
-
-    fig.suptitle(f"Frame {frame} re-rendered at its estimated pose")
-    return fig
-
-
-def up_axis(poses):
-    """The world axis (0, 1 or 2) nearest the cameras' mean up (-y in OpenCV axes), from poses
-    (N, 4, 4): rooms are filmed with the camera roughly upright."""
-    down = poses[:, :3, 1].mean(0)  # (3,) the cameras' mean +y, in the world
-    return int(np.abs(down).argmax())
-
-
-def draw_trajectory(est_t, gt_t, up):
-    """Top view, looking down world axis `up`, of the ground-truth and the rigidly aligned
-    estimated camera centres (N, 3), in metres -> a Figure titled with the ATE."""
-    ate_cm = ate(est_t, gt_t)["ate_rmse_cm"]
-    R, t = align_rigid(est_t, gt_t)
-    aligned = est_t @ R.T + t
-    a, b = [k for k in range(3) if k != up]  # the floor's two axes
-
-    fig = Figure(figsize=(6, 5.4), layout="constrained")
-    ax = fig.subplots()
-
-    ax.plot(gt_t[:, a], gt_t[:, b], color="0.15", lw=1.5, label="ground truth")
-    ax.plot(aligned[:, a], aligned[:, b], color="tab:orange", lw=1.5,
-            label="estimate, aligned (rotation + translation)")
-    ax.plot(gt_t[0, a], gt_t[0, b], "o", color="0.15", label="first frame")
-
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel(f"{'xyz'[a]} [m]")
-    ax.set_ylabel(f"{'xyz'[b]} [m]")
-    ax.set_title(f"Camera centres, top view: ATE RMSE {ate_cm:.2f} cm")
-    ax.legend(fontsize=9)
-    ax.grid(alpha=0.3)
-    return fig
-
-
-# %%
-def input_views(scene, ids, poses):
-    """(c2w (4, 4), depth (H, W) numpy) of each frame ids[n] at poses[n], read as needed."""
-    for i, pose in zip(ids, poses):
-        yield pose, read_frame(scene, i)[1].numpy()
-
-
-def write_mesh(path, model, cfg, scene, ids, est):
-    """mesh.ply: the SDF's zero level, without the faces that no input view (at its estimated
-    pose) saw. -> the number of faces kept."""
-    verts, faces, rgb = extract_mesh(model, scene.bound, cfg.mesh_voxel, cfg.render_chunk)
-    views = input_views(scene, ids, est)
-    used, faces = cull_unseen(verts, faces, views, scene.K, cfg.tr)
-    write_ply(path, verts[used], faces, rgb[used])
-    return len(faces)
-
-
-def rerender_views(model, cfg, scene, ids, est, out_dir):
-    """Depth L1 (cm) and PSNR (dB) of every eval_every-th input view re-rendered at its
-    estimated pose, where it has depth; n_pictures of them written as view_NNNNNN.png."""
-    dev = next(model.parameters()).device
-    gen = torch.Generator(dev).manual_seed(cfg.seed)
-    evals = list(range(0, len(ids), cfg.eval_every))
-    picks = np.linspace(0, len(evals) - 1, cfg.n_pictures).round().astype(int)
-    shown = {evals[k] for k in picks}
-
-    l1 = []
-    psnr = []
-    for n in evals:
-        colour, depth = (t.to(dev) for t in read_frame(scene, ids[n]))
-        c2w = torch.tensor(est[n]).float().to(dev)
-        rgb_hat, d_hat = render_image(model, cfg, scene.K, c2w, depth, gen)
-        valid = depth > 0
-        l1.append(100 * (d_hat - depth)[valid].abs().mean().item())
-        mse = ((rgb_hat - colour)[valid] ** 2).mean().item()
-        psnr.append(-10 * math.log10(mse))
-        if n in shown:
-            images = [t.cpu().numpy() for t in (colour, rgb_hat, depth, d_hat)]
-            fig = draw_view(*images, cfg.tr, ids[n])
-            save_figure(fig, os.path.join(out_dir, f"view_{ids[n]:06d}.png"), cfg.picture_dpi)
-    return {"depth_l1_cm": float(np.mean(l1)), "psnr_db": float(np.mean(psnr))}
-
-
-def reconstruct(cfg, scene, ids, model, est, out_dir):
-    """After the run: mesh.ply, depth L1 and PSNR of the re-rendered input views, pictures and
-    the trajectory picture (with ground truth). Returns the metrics."""
-    write_mesh(os.path.join(out_dir, "mesh.ply"), model, cfg, scene, ids, est)
-    metrics = rerender_views(model, cfg, scene, ids, est, out_dir)
-
-    if scene.poses is not None:
-        ok = np.isfinite(scene.poses[ids]).all((1, 2))
-        if ok.sum() > 2:
-            gt_t = scene.poses[ids][ok, :3, 3]
-            fig = draw_trajectory(est[ok, :3, 3], gt_t, up_axis(est))
-            save_figure(fig, os.path.join(out_dir, "trajectory.png"), cfg.picture_dpi)
-    return metrics
-
-
-# %% [markdown]
-# ## Figures: each equation at work, drawn from the run's own map
-#
-# Each figure has a function that computes its numbers (plain arrays, from a model, a `Config` and
-# the scene) and one that draws exactly those numbers as a matplotlib `Figure`; a `figure_of_`
-# function reads what a finished run needs, and `write_figures` saves all six under `figures/`. In
-# a notebook, call either half on a finished run, or on `load_map`'s.
-#
-# ### The factor grids on a slice (Sec. 3.1, Eq. (1))
-#
-# A horizontal slice through the objects: the height holding the most upright measured surface,
-# between the 15th and 85th percentile of heights, so that the floor and the ceiling are left out.
-# "Up" is the cameras' mean up vector.
-
-
-# %%
-def view_points(depth, c2w, K):
-    """Every pixel's measured surface point (H, W, 3), world coordinates, of one view."""
-    H, W = depth.shape
-    rows = torch.arange(H, device=depth.device)
-    cols = torch.arange(W, device=depth.device)
-    v, u = torch.meshgrid(rows, cols, indexing="ij")
-    uv = torch.stack([u, v], -1).reshape(-1, 2).float()  # (H W, 2)
-    rays_o, rays_d = pixel_rays(uv, K, c2w.expand(len(uv), 4, 4))
-    points = rays_o + depth.reshape(-1, 1) * rays_d  # (H W, 3)
-    return points.reshape(H, W, 3)
-
-
-def upright_heights(depth, c2w, K, axis):
-    """Heights along world axis `axis` of a view's measured points whose surface stands upright
-    (its normal, from the next pixels' points, within 45 degrees of horizontal) -> (P,)."""
-    points = view_points(depth, c2w, K)
-    corner = points[:-1, :-1]  # (H - 1, W - 1, 3)
-    along_u = points[:-1, 1:] - corner
-    along_v = points[1:, :-1] - corner
-    normal = torch.linalg.cross(along_u, along_v)  # (H - 1, W - 1, 3)
-    here = depth[:-1, :-1] > 0
-    right = depth[:-1, 1:] > 0
-    below = depth[1:, :-1] > 0
-    measured = here & right & below  # all three points measured
-
-    vertical = normal[..., axis].abs()
-    upright = vertical < math.sqrt(0.5) * normal.norm(dim=-1)  # cos 45 degrees
-    return corner[measured & upright][:, axis]
-
-
-def slice_height(heights, *, band=0.15, bin_m=0.05):
-    """A height through the objects: the bin_m-wide bin holding the most upright surface
-    (walls hold the same at every height, objects add theirs), searched between the band and
-    1 - band quantiles of the heights, so that floor and ceiling clutter is left out."""
-    lo, hi = np.quantile(heights, [band, 1 - band])
-    edges = np.arange(lo, hi + bin_m, bin_m)
-    counts, _ = np.histogram(heights, edges)
-    k = int(counts.argmax())
-    return float(edges[k] + bin_m / 2)
-
-
-def mesh_section(verts, faces, axis, height):
-    """Where a triangle mesh (V, 3), (F, 3) crosses the plane x[axis] = height: segments
-    (M, 2, 3), one a triangle that has vertices on both sides."""
-    d = verts[:, axis] - height  # (V,)
-    below = d[faces] < 0  # (F, 3)
-    f = faces[below.any(1) & ~below.all(1)]  # (M, 3)
-
-    # The two edges of each triangle whose ends lie on opposite sides, and where they cross.
-    start = f
-    end = np.roll(f, -1, 1)  # edges 0-1, 1-2, 2-0
-    cuts = (d[start] < 0) != (d[end] < 0)  # (M, 3)
-    t = d[start] / np.where(cuts, d[start] - d[end], 1)
-    points = verts[start] + t[..., None] * (verts[end] - verts[start])  # (M, 3, 3)
-    two = np.argsort(~cuts, 1, kind="stable")[:, :2]  # (M, 2)
-    return np.take_along_axis(points, two[..., None], 1)  # (M, 2, 3)
-
-
-# %% [markdown]
-# On the slice: the coarsest and the finest basis level's channel (their tiles dashed), the
-# coefficient channel, their product $f$, and $s$ with its zero level beside the ground truth's
-# cross-section.
-
-
-# %%
-class GridSlice(NamedTuple):
-    """The factor-grid figure's numbers on a horizontal slice, each image (n_b, n_a): world
-    axes a, b across it; the coarsest and finest basis level's channel (its index in f)."""
-    axes: tuple  # (a, b): the world axes along the image's columns and rows
-    extent: tuple  # (a_lo, a_hi, b_lo, b_hi) metres
-    height: float  # metres along the third (vertical) axis
-    channels: tuple  # (coarse, finest): their index among the C channels of f
-    periods: tuple  # (coarse, finest) metres: each level's tile
-    basis_coarse: np.ndarray  # b at the coarse channel
-    basis_fine: np.ndarray  # b at the finest channel
-    coeff: np.ndarray  # c at the finest channel
-    feature: np.ndarray  # f = b * c at the finest channel, Eq. (1)'s input
-    sdf: np.ndarray  # s(x), Eq. (1), units of tr
-    section: np.ndarray  # (M, 2, 2) the ground-truth mesh's cross-section on (a, b), or None
-
-
-def factor_slice(model, axis, height, gt_mesh=None, pixels=240):
-    """The geometry factor grids on the plane x[axis] = height across the bound, `pixels`
-    along its longer side -> GridSlice; gt_mesh (verts, faces) adds its cross-section."""
-    grids = model.geo
-    bound = grids.bound.cpu().numpy()
-    a, b = [k for k in range(3) if k != axis]
-    step = max(np.ptp(bound[[a, b]], 1)) / pixels
-    along_a = np.arange(bound[a, 0] + step / 2, bound[a, 1], step)
-    along_b = np.arange(bound[b, 0] + step / 2, bound[b, 1], step)
-    grid_b, grid_a = np.meshgrid(along_b, along_a, indexing="ij")  # (n_b, n_a)
-
-    x = np.zeros((*grid_a.shape, 3))
-    x[..., a] = grid_a
-    x[..., b] = grid_b
-    x[..., axis] = height
-
-    dev = grids.bound.device
-    points = torch.tensor(x.reshape(-1, 3), dtype=torch.float32, device=dev)  # (P, 3)
-    with torch.no_grad():
-        basis = grids.basis_features(points)  # (P, C)
-        coeff = grids.coeff_features(points)  # (P, C)
-        sdf = model.sdf(points)  # (P,)
-
-    ends = np.cumsum([g.shape[1] for g in grids.basis]) - 1  # each level's last channel
-    coarse = int(ends[0])  # the last: the first channels are the smoothest atoms
-    fine = int(ends[-1])
-
-    def image(values):
-        return values.reshape(grid_a.shape).cpu().numpy()
-
-    section = None
-    if gt_mesh is not None:
-        section = mesh_section(*gt_mesh, axis, height)[..., [a, b]]
-
-    periods = grids.periods.tolist()
-    return GridSlice(
-        axes=(a, b),
-        extent=(*bound[a], *bound[b]),
-        height=height,
-        channels=(coarse, fine),
-        periods=(periods[0], periods[-1]),
-        basis_coarse=image(basis[:, coarse]),
-        basis_fine=image(basis[:, fine]),
-        coeff=image(coeff[:, fine]),
-        feature=image(basis[:, fine] * coeff[:, fine]),
-        sdf=image(sdf),
-        section=section,
-    )
-
-
-# %%
-def mark_tiles(ax, extent, origin, period):
-    """Dashed lines where a basis level's tiles meet, inside extent (a_lo, a_hi, b_lo, b_hi)."""
-    for edge in np.arange(origin[0], extent[1], period)[1:]:
-        ax.axvline(edge, color="white", lw=0.8, ls="--")
-    for edge in np.arange(origin[1], extent[3], period)[1:]:
-        ax.axhline(edge, color="white", lw=0.8, ls="--")
-
-
-def draw_factor_slice(g):
-    """GridSlice -> a Figure: the coarse and finest basis channel (tiles marked), the
-    coefficient channel, their product f, and s(x) with its zero level beside the ground
-    truth's cross-section."""
-    fig = Figure(figsize=(13, 7.6), layout="constrained")
-    axes = fig.subplots(2, 3)
-    names = "xyz"
-    origin = (g.extent[0], g.extent[2])
-    style = dict(extent=g.extent, origin="lower", cmap="viridis")
-    coarse, fine = g.channels
-
-    panels = [
-        (g.basis_coarse, f"coarsest basis level, b channel {coarse}\ntile {g.periods[0]:.2f} m"),
-        (g.basis_fine, f"finest basis level, b channel {fine}\ntile {g.periods[1]:.2f} m"),
-        (g.coeff, f"coefficient grid, c channel {fine}"),
-        (g.feature, f"f = b * c, channel {fine} (Sec. 3.1)"),
-    ]
-    for ax, (values, title) in zip(axes.flat, panels):
-        shown = ax.imshow(values, **style)
-        fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.03)
-        ax.set_title(title, fontsize=10)
-
-    mark_tiles(axes[0, 0], g.extent, origin, g.periods[0])
-    mark_tiles(axes[0, 1], g.extent, origin, g.periods[1])
-
-    sdf_ax = axes[1, 1]
-    shown = sdf_ax.imshow(
-        g.sdf.clip(-1, 1),
-        extent=g.extent,
-        origin="lower",
-        cmap="RdBu",
-        vmin=-1,
-        vmax=1,
-    )
-    fig.colorbar(shown, ax=sdf_ax, fraction=0.046, pad=0.03)
-    sdf_ax.set_title("s(x) = MLP_g(f_g(x)) [tr], Eq. (1)\nzero level black", fontsize=10)
-
-    level_ax = axes[1, 2]
-    level_ax.set_title("zero level of s against the ground truth", fontsize=10)
-    for ax in (sdf_ax, level_ax):
-        zero = dict(levels=[0], colors="black", linewidths=1)
-        ax.contour(g.sdf, extent=g.extent, **zero)
-
-    if g.section is not None:
-        level_ax.add_collection(LineCollection(g.section, colors="tab:orange", linewidths=1,
-                                               label="ground-truth mesh"))
-        level_ax.legend(fontsize=8, loc="upper right")
-    level_ax.set_xlim(g.extent[:2])
-    level_ax.set_ylim(g.extent[2:])
-    level_ax.set_aspect("equal")
-
-    for ax in axes.flat:
-        ax.set_xlabel(f"{names[g.axes[0]]} [m]", fontsize=9)
-        ax.set_ylabel(f"{names[g.axes[1]]} [m]", fontsize=9)
-
-    vertical = names[3 - sum(g.axes)]
-    fig.suptitle(f"Factor grids (Sec. 3.1, Eq. 1): the geometry field on the slice "
-                 f"{vertical} = {g.height:.2f} m")
-    return fig
-
-
-# %%
-def figure_of_grids(model, cfg, scene, ids, est):
-    """The factor-grid figure on a slice through the objects: at the height of most upright
-    surface in every eval_every-th view (at its estimated pose)."""
-    axis = up_axis(est)
-    heights = []
-    for n in range(0, len(ids), cfg.eval_every):
-        depth = read_frame(scene, ids[n])[1]
-        c2w = torch.tensor(est[n], dtype=torch.float32)
-        heights.append(upright_heights(depth, c2w, scene.K, axis).numpy())
-    height = slice_height(np.concatenate(heights))
-
-    gt_mesh = None
-    if scene.gt_mesh:
-        gt_mesh = read_ply(scene.gt_mesh)[:2]
-    return draw_factor_slice(factor_slice(model, axis, height, gt_mesh))
-
-
-# %% [markdown]
-# ### One ray through Eq. (2)-(4) and the losses' bands
-#
-# The ray through the valid pixel nearest the image centre, sampled as training samples it: $s$ at
-# each sample, coloured by the loss term that sees it, over the opacity, the transmittance and the
-# weights; $\sum_i w_i z_i$ is drawn where Eq. (4) puts it, beside the measured $D$.
-
-
-# %%
-class RayProfile(NamedTuple):
-    """One ray's samples (S,) and what Eq. (2)-(4) and the loss bands make of them."""
-    z: np.ndarray  # sample depths along the optical axis (m)
-    surface: np.ndarray  # True: one of the n_surf samples around D, else stratified
-    sdf: np.ndarray  # s at each sample, units of tr
-    alpha: np.ndarray  # opacity, Eq. (2)
-    trans: np.ndarray  # transmittance prod_{j<i} (1 - alpha_j)
-    weights: np.ndarray  # w = alpha * trans, Eq. (3)
-    free: np.ndarray  # the samples the free-space term sees, Eq. (9)
-    centre: np.ndarray  # ... the SDF term's centre band, Eq. (10)
-    tail: np.ndarray  # ... the SDF term's tail, Eq. (10)
-    depth_m: float  # D, measured
-    depth: float  # sum w z, Eq. (4)
-    tr: float
-    centre_band: float
-
-
-def central_pixel(depth):
-    """The pixel (u, v) with depth nearest the image's centre."""
-    H, W = depth.shape
-    v, u = torch.nonzero(depth > 0, as_tuple=True)
-    du = u - (W - 1) / 2
-    dv = v - (H - 1) / 2
-    gap = du ** 2 + dv ** 2
-    k = int(gap.argmin())
-    return int(u[k]), int(v[k])
-
-
-def ray_profile(model, cfg, K, depth, c2w, pixel, gen):
-    """Render the ray through pixel (u, v) of a view (depth (H, W), c2w (4, 4)) as training
-    samples it -> RayProfile."""
-    u, v = pixel
-    uv = torch.tensor([[u, v]], dtype=torch.float32, device=depth.device)
-    rays_o, rays_d = pixel_rays(uv, K, c2w[None])
-    depth_m = depth[v, u][None]  # (1,)
-    with torch.no_grad():
-        _, d_hat, sdf, z = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
-
-    nodes = z_nodes(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
-                    halfwidth=cfg.surf_halfwidth, tr=cfg.tr)
-    surface = torch.argsort(nodes, dim=-1, stable=True) >= cfg.n_strat  # jitter keeps the order
-
-    alpha = opacity(sdf, cfg.beta)
-    bands = sample_masks(z, depth_m, tr=cfg.tr, centre_band=cfg.centre_band)
-
-    def row(values):
-        return values[0].cpu().numpy()
-
-    return RayProfile(
-        z=row(z),
-        surface=row(surface),
-        sdf=row(sdf),
-        alpha=row(alpha),
-        trans=row(transmittance(alpha)),
-        weights=row(sdf_to_weights(sdf, cfg.beta)),
-        free=row(bands[0]),
-        centre=row(bands[1]),
-        tail=row(bands[2]),
-        depth_m=depth_m.item(),
-        depth=d_hat.item(),
-        tr=cfg.tr,
-        centre_band=cfg.centre_band,
-    )
-
-
-# %%
-def shade_bands(ax, r):
-    """The truncation region D +- tr and its centre band, and the measured and rendered depth."""
-    ax.axvspan(r.depth_m - r.tr, r.depth_m + r.tr, color="tab:orange", alpha=0.15)
-    band = r.centre_band * r.tr
-    ax.axvspan(r.depth_m - band, r.depth_m + band, color="tab:red", alpha=0.2)
-    ax.axvline(r.depth_m, color="black", ls="--", lw=1, label="D, measured")
-    ax.axvline(r.depth, color="tab:green", lw=1, label=r"$\sum_i w_i z_i$, Eq. (4)")
-
-
-def draw_ray(r, title):
-    """RayProfile -> a Figure: s at each sample, coloured by the loss term that sees it, over
-    alpha, transmittance and weights; the whole ray on the left, D +- 2.5 tr on the right."""
-    fig = Figure(figsize=(13, 7), layout="constrained")
-    axes = fig.subplots(2, 2, sharex="col")
-
-    terms = [
-        (r.free, "tab:blue", "free space, Eq. (9)"),
-        (r.centre, "tab:red", "SDF centre band, Eq. (10)"),
-        (r.tail, "tab:orange", "SDF tail, Eq. (10)"),
-        (~(r.free | r.centre | r.tail), "0.6", "no SDF term"),
-    ]
-
-    for column in range(2):
-        top = axes[0, column]
-        bottom = axes[1, column]
-        for ax in (top, bottom):
-            shade_bands(ax, r)
-
-        top.plot(r.z, r.sdf, color="0.7", lw=1)
-        for mask, colour, label in terms:
-            top.plot([], [], "s", color=colour, label=label)  # the legend's entry
-            for kind, marker in ((False, "o"), (True, "D")):
-                keep = mask & (r.surface == kind)
-                top.plot(r.z[keep], r.sdf[keep], marker, color=colour, ms=5)
-
-        top.set_ylim(-1.6, 1.6)
-        top.set_ylabel("s [tr]")
-
-        bottom.plot(r.z, r.alpha, ".-", color="tab:purple", label="alpha, Eq. (2)")
-        bottom.plot(r.z, r.trans, ".-", color="tab:gray", label="transmittance")
-        bottom.plot(r.z, r.weights, ".-", color="tab:green", label="w, Eq. (3)")
-        bottom.set_xlabel("z [m]")
-
-    near = 2.5 * r.tr
-    axes[1, 1].set_xlim(r.depth_m - near, r.depth_m + near)
-
-    axes[0, 0].set_title("the whole ray (dots: stratified, diamonds: surface samples)")
-    axes[0, 1].set_title(f"near the surface: D ± tr shaded, centre band "
-                         f"± {r.centre_band} tr darker")
-
-    axes[0, 1].legend(fontsize=8, loc="lower left")
-    axes[1, 1].legend(fontsize=8, loc="upper right")
-
-    fig.suptitle(title)
-    return fig
-
-
-def figure_of_ray(model, cfg, scene, ids, est, n):
-    """The central ray of frame ids[n] at its estimated pose, sampled as training does."""
-    dev = next(model.parameters()).device
-    depth = read_frame(scene, ids[n])[1].to(dev)
-    c2w = torch.tensor(est[n], dtype=torch.float32, device=dev)
-    gen = torch.Generator(dev).manual_seed(cfg.seed)
-
-    ray = ray_profile(model, cfg, scene.K, depth, c2w, central_pixel(depth), gen)
-    return draw_ray(ray, f"One ray of frame {ids[n]} through Eq. (2)-(4) and the losses' bands")
-
-
-# %% [markdown]
-# ### Tracking one frame again (Eq. (11)-(12))
-#
-# A middle frame tracked again on the final map from two starts, to see what the velocity prior
-# is worth: Eq. (12)'s guess from the two previous estimates, and the previous pose itself; and
-# by both trackers, Adam and Levenberg-Marquardt, to see which settles. After each step, the
-# loss and the pose's error against the ground truth; the rotation's error is the angle of the
-# relative rotation $R$, $\arccos((\mathrm{tr}\,R - 1)/2)$. A Levenberg-Marquardt step costs
-# more than an Adam iteration (a Jacobian of six columns), so the steps are not equal work.
-
-
-# %%
-class TrackTrace(NamedTuple):
-    """Tracking one frame again, from each start: after each step (starts, steps) the loss of
-    Eq. (11) and the pose's error against the ground truth (nan without it)."""
-    starts: tuple  # the starts' names
-    loss: np.ndarray  # (starts, steps)
-    trans_cm: np.ndarray  # (starts, steps)
-    rot_deg: np.ndarray  # (starts, steps)
-    kept: np.ndarray  # (starts,) the lowest-loss step: the pose track keeps
-    poses: np.ndarray  # (starts, steps, 4, 4)
-
-
-def pose_error(T, gt):
-    """Translation (cm) and rotation (degrees) between two poses (4, 4), numpy."""
-    trans_cm = 100 * np.linalg.norm(T[:3, 3] - gt[:3, 3])
-    relative = T[:3, :3].T @ gt[:3, :3]
-    cos = (np.trace(relative) - 1) / 2
-    return trans_cm, math.degrees(math.acos(np.clip(cos, -1, 1)))
-
-
-def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
-    """Track frame (colour, depth) from each of starts (a dict: name -> (4, 4)) for iters with
-    cfg's tracker, the generator seeded alike each time -> TrackTrace, the poses after 0, 1, 2
-    ... steps (rows padded with nan where Levenberg-Marquardt stopped early); gt (4, 4) numpy
-    or None."""
-    colour, depth = frame
-    steps_of = lm_steps if cfg.tracker == "lm" else track_steps
-    rows = []
-    for T_init in starts.values():
-        gen = torch.Generator(depth.device).manual_seed(seed)
-        steps = steps_of(model, cfg, K, colour, depth, T_init, gen, iters)
-        row = []
-        for T, loss in steps:
-            row.append((T.cpu().double().numpy(), loss.item()))
-        rows.append(row)
-
-    width = max(len(row) for row in rows)
-    poses = np.full((len(rows), width, 4, 4), np.nan)  # (starts, steps, 4, 4)
-    loss = np.full((len(rows), width), np.nan)  # (starts, steps)
-    errors = np.full((len(rows), width, 2), np.nan)
-    for k, row in enumerate(rows):
-        for i, (T, value) in enumerate(row):
-            poses[k, i] = T
-            loss[k, i] = value
-            if gt is not None:
-                errors[k, i] = pose_error(T, gt)
-    return TrackTrace(
-        starts=tuple(starts),
-        loss=loss,
-        trans_cm=errors[..., 0],
-        rot_deg=errors[..., 1],
-        kept=np.nanargmin(loss, 1),  # the first lowest, as track's strict "<" keeps
-        poses=poses,
-    )
-
-
-def join_traces(a, b):
-    """Two TrackTraces as one, b's starts after a's, the shorter rows padded with nan."""
-    width = max(a.loss.shape[1], b.loss.shape[1])
-
-    def padded(x):
-        shape = (x.shape[0], width - x.shape[1], *x.shape[2:])
-        return np.concatenate([x, np.full(shape, np.nan)], 1)
-
-    arrays = {}
-    for name in ("loss", "trans_cm", "rot_deg", "poses"):
-        arrays[name] = np.concatenate([padded(getattr(a, name)), padded(getattr(b, name))])
-    return TrackTrace(starts=a.starts + b.starts, kept=np.concatenate([a.kept, b.kept]),
-                      **arrays)
-
-
-# %%
-def draw_tracking(t, title, budgets):
-    """TrackTrace -> a Figure: loss, translation and rotation error after each step, a line a
-    start (and tracker), the kept pose starred, and each tracker's budget of steps in a run
-    dotted (budgets: {label: steps})."""
-    fig = Figure(figsize=(13, 4.4), layout="constrained")
-    axes = fig.subplots(1, 3)
-
-    series = [
-        (t.loss, "loss, Eq. (11)"),
-        (t.trans_cm, "|t - t_gt| [cm]"),
-        (t.rot_deg, "rotation error [degrees]"),
-    ]
-
-    steps = np.arange(t.loss.shape[1])  # 0: the start
-    for ax, (values, label) in zip(axes, series):
-        for k, name in enumerate(t.starts):
-            style = "s--" if name.startswith("Levenberg") else ".-"
-            line = ax.plot(steps, values[k], style, ms=4, label=name)[0]
-            kept = t.kept[k]
-            colour = line.get_color()
-            ax.plot(steps[kept], values[k, kept], "*", ms=14, color=colour)
-
-        for (what, budget), dots in zip(budgets.items(), (":", "-.")):
-            ax.axvline(budget, color="0.4", ls=dots, label=what)
-        ax.set_xlabel("steps taken (0: the start)")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-
-    axes[0].set_yscale("log")
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncols=3, fontsize=8)  # off the curves
-
-    fig.suptitle(title + " (stars: the pose tracking keeps)")
-    return fig
-
-
-def figure_of_tracking(model, cfg, scene, ids, est, n):
-    """Frame ids[n] tracked again on the final map by Adam and by Levenberg-Marquardt, each
-    from Eq. (12)'s guess and from the previous pose, for 1.5 x its budget in the run's
-    settings; None before the third frame, or for a frame that cannot be tracked (untracked)."""
-    if n < 2:
-        return None
-
-    dev = next(model.parameters()).device
-    frame = [t.to(dev) for t in read_frame(scene, ids[n])]
-    previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
-    before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
-    if untracked(model.geo.bound, cfg, scene.K, frame[1], previous):
-        return None
-
-    starts = {
-        "constant velocity, Eq. (12)": const_velocity(previous, before),
-        "the previous pose": previous,
-    }
-
-    truth = None
-    if scene.poses is not None and np.isfinite(scene.poses[ids[n]]).all():
-        truth = scene.poses[ids[n]]
-
-    traces = []
-    budgets = {}
-    for name, tracker in (("Adam", "adam"), ("Levenberg-Marquardt", "lm")):
-        c = dataclasses.replace(cfg, tracker=tracker)
-        budget = track_iters(c, n)
-        iters = budget + budget // 2  # past the budget: does either start still improve?
-        named = {f"{name}, from {k}": T for k, T in starts.items()}
-        traces.append(tracking_trace(model, c, scene.K, frame, named, truth, iters=iters,
-                                     seed=cfg.seed))
-        # Adam's last iteration moves a pose it never evaluates; LM evaluates each step.
-        steps = budget - 1 if tracker == "adam" else budget
-        budgets[f"{name}: the budget's {steps} steps"] = steps
-
-    title = f"Tracking (Eq. 11-12): frame {ids[n]} again on the final map"
-    return draw_tracking(join_traces(*traces), title, budgets)
-
-
-# %% [markdown]
-# ### The mapping window (Sec. 3.3)
-#
-# The last keyframe's window: how much of it each earlier keyframe sees, which `select_window`
-# takes, and the cameras from above, an arrow along each optical axis.
-
-
-# %%
-def read_keyframes(scene, ids, est, mapped):
-    """Keyframes of the run's mapped frames (positions in ids) at their estimated poses."""
-    keyframes = []
-    for n in mapped:
-        colour, depth = read_frame(scene, ids[n])
-        c2w = torch.tensor(est[n], dtype=torch.float32)
-        keyframes.append(make_keyframe(colour, depth, c2w, scene.depth_scale))
-    return keyframes
-
-
-class WindowChoice(NamedTuple):
-    """The mapping window of one keyframe: every earlier keyframe's co-visibility and choice."""
-    frames: np.ndarray  # (B + 1,) frame numbers: the earlier keyframes, then this one
-    overlap: np.ndarray  # (B,) the fraction of this keyframe's points each one sees
-    window: list  # indices into frames[:-1], oldest first: select_window's
-    centres: np.ndarray  # (B + 1, 3) camera centres
-    forward: np.ndarray  # (B + 1, 3) viewing directions (camera z)
-
-
-def window_choice(cfg, K, keyframes, frames, gen):
-    """The window map_keyframe chooses for keyframes[-1] among the earlier ones (frame numbers
-    `frames`), as choose_window measures it -> WindowChoice."""
-    overlap, window = choose_window(cfg, K, keyframes[:-1], keyframes[-1], gen)
-    poses = torch.stack([kf.c2w for kf in keyframes]).cpu().numpy()  # (B + 1, 4, 4)
-    return WindowChoice(
-        frames=np.asarray(frames),
-        overlap=overlap.cpu().numpy(),
-        window=window,
-        centres=poses[:, :3, 3],
-        forward=poses[:, :3, 2],
-    )
-
-
-# %%
-def draw_window(w, up, map_window):
-    """WindowChoice -> a Figure: the co-visibility bars, the window's in orange, beside a top
-    view (across world axis `up`) of the keyframe cameras, the window's highlighted."""
-    fig = Figure(figsize=(13, 5), layout="constrained")
-    bars, top = fig.subplots(1, 2, width_ratios=(1.3, 1))
-
-    chosen = np.isin(np.arange(len(w.overlap)), w.window)
-    colours = np.where(chosen, "tab:orange", "0.65")
-    width = 0.8 * np.diff(w.frames).min()
-
-    bars.bar(w.frames[:-1], w.overlap, width=width, color=colours)
-    bars.bar(
-        w.frames[-2],
-        w.overlap[-1],
-        width=width,
-        color="none",
-        edgecolor="black",
-        hatch="//",
-        label="the last keyframe: always in",
-    )
-
-    bars.set_xlabel("keyframe (frame number)")
-    bars.set_ylabel("co-visibility: share of its points seen")
-    bars.set_title(f"|W| - 2 = {map_window - 2} most co-visible + the last keyframe "
-                   f"+ frame {w.frames[-1]}", fontsize=10)
-    bars.legend(fontsize=8)
-
-    a, b = [k for k in range(3) if k != up]
-    span = np.ptp(w.centres[:, [a, b]], 0).max()
-    arrow = 0.15 * max(span, 0.1)  # metres
-
-    current = np.arange(len(w.frames)) == len(w.frames) - 1
-    earlier = np.append(~chosen, False)
-    groups = [
-        (earlier, "0.65", "earlier keyframes"),
-        (np.append(chosen, False), "tab:orange", "in the window"),
-        (current, "tab:red", f"frame {w.frames[-1]}"),
-    ]
-
-    for keep, colour, label in groups:
-        c = w.centres[keep][:, [a, b]]
-        f = w.forward[keep][:, [a, b]]
-        top.quiver(
-            *c.T,
-            *f.T,
-            color=colour,
-            angles="xy",
-            scale_units="xy",
-            scale=1 / arrow,  # an arrow `arrow` metres long
-            width=0.004,
-            label=label,
-        )
-        top.plot(c[:, 0], c[:, 1], "o", color=colour, ms=3)
-
-    tips = w.centres + arrow * w.forward
-    tips = tips[:, [a, b]]
-    top.update_datalim(tips)  # the arrows' tips inside the axes too
-    top.autoscale_view()
-
-    top.set_aspect("equal", adjustable="datalim")
-    top.set_xlabel(f"{'xyz'[a]} [m]")
-    top.set_ylabel(f"{'xyz'[b]} [m]")
-    top.set_title("keyframe cameras, top view (arrows: viewing direction)", fontsize=10)
-    top.legend(fontsize=8)
-
-    fig.suptitle("Mapping window (Sec. 3.3): which keyframes are optimised with this one")
-    return fig
-
-
-# %%
-def figure_of_window(cfg, scene, ids, est, steps):
-    """The last keyframe's mapping window, from the run's mapped frames (steps.txt) at their
-    estimated poses; None with fewer than two keyframes."""
-    mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
-    if len(mapped) < 2:
-        return None
-
-    keyframes = read_keyframes(scene, ids, est, mapped)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    w = window_choice(cfg, scene.K, keyframes, [ids[n] for n in mapped], gen)
-    return draw_window(w, up_axis(est), cfg.map_window)
-
-
-# %% [markdown]
-# ### The run at a glance
-#
-# From `steps.txt`: each frame's camera error as printed and after the ATE's alignment, the
-# tracking loss and the mapping loss. Where a long run goes wrong shows here.
-
-
-# %%
-def draw_glance(steps, aligned_cm):
-    """A run's steps.txt columns (read_steps) and the per-frame aligned error (N,) or None ->
-    a Figure: the error, the tracking loss and the mapping loss against the frame."""
-    fig = Figure(figsize=(12, 7.5), layout="constrained")
-    error, track, mapping = fig.subplots(3, 1, sharex=True)
-
-    frame = steps["frame"] + 1  # as the per-frame line counts
-    error.plot(frame, steps["dist_cm"], color="tab:blue", label="|t - t_gt| (as printed)")
-    if aligned_cm is not None:
-        rmse = np.sqrt(np.nanmean(aligned_cm ** 2))
-        error.plot(frame, aligned_cm, color="tab:orange",
-                   label=f"after alignment (ATE RMSE {rmse:.2f} cm)")
-    error.set_ylabel("camera error [cm]")
-    error.legend(fontsize=8)
-
-    track.plot(frame, steps["track_loss"], ".", ms=3, color="tab:green")
-    track.set_ylabel("tracking loss, Eq. (11)")
-
-    mapped = ~np.isnan(steps["map_loss"])
-    mapping.plot(frame[mapped], steps["map_loss"][mapped], "o-", ms=3, color="tab:purple")
-    mapping.set_ylabel("mapping loss, Eq. (11)")
-    mapping.set_xlabel("frame")
-
-    for ax, values in ((track, steps["track_loss"]), (mapping, steps["map_loss"])):
-        if (values > 0).any():  # a loss of 0 (nothing seen) has no place on a log axis
-            ax.set_yscale("log")
-    for ax in (error, track, mapping):
-        ax.grid(alpha=0.3)
-
-    fig.suptitle("The run at a glance (Sec. 3.3): every frame's error and losses")
-    return fig
-
-
-def figure_of_glance(scene, ids, est, steps):
-    """The run at a glance, with each frame's aligned error where there is ground truth."""
-    errors = None
-    if scene.poses is not None:
-        gt = scene.poses[ids]
-        ok = np.isfinite(gt).all((1, 2))
-        errors = np.full(len(est), np.nan)  # (N,) cm
-        errors[ok] = aligned_errors(est[ok, :3, 3], gt[ok, :3, 3])
-    return draw_glance(steps, errors)
-
-
-# %% [markdown]
-# ### Model size against scene size (Fig. 7)
-#
-# `SceneModel`'s parameters on cubes of 1 to 40 m stay the same, since the basis is tiled; a dense
-# grid of as many channels, with cells as fine as the geometry's finest, grows with the volume.
-
-
-# %%
-def model_sizes(cfg, cell, sides=(1, 2, 5, 10, 20, 40)):
-    """SceneModel's parameters on cubes of these sides (m), and those of a dense grid of as
-    many channels with `cell`-metre cells -> (sides, ours, dense)."""
-    ours = []
-    for side in sides:
-        model = SceneModel(cfg, [[0, side]] * 3)
-        ours.append(sum(p.numel() for p in model.parameters()))
-    dense = [sum(cfg.basis_dims) * (side / cell) ** 3 for side in sides]
-    return np.array(sides, float), np.array(ours, float), np.array(dense)
-
-
-def draw_model_sizes(sides, ours, dense, cell_cm):
-    """model_sizes' numbers -> a Figure, both axes logarithmic, as the paper's Fig. 7."""
-    fig = Figure(figsize=(6.5, 4.8), layout="constrained")
-    ax = fig.subplots()
-
-    ax.loglog(sides, ours, "o-", color="tab:orange", label="factor grids + decoders (this model)")
-    ax.loglog(sides, dense, "s--", color="0.3",
-              label=f"dense grid, {cell_cm:.1f} cm cells, same channels")
-
-    ax.set_xlabel("side of a cubic scene [m]")
-    ax.set_ylabel("parameters")
-    ax.set_title("Model size against scene size (Fig. 7)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-
-    return fig
-
-
-def figure_of_model_size(cfg, bound):
-    """Fig. 7 against a dense grid with this map's finest geometry cells (M / scene_reso_g)."""
-    cell = np.ptp(np.asarray(bound, dtype=float), 1).max() / cfg.scene_reso_g  # metres
-    return draw_model_sizes(*model_sizes(cfg, cell), 100 * cell)
-
-
-# %% [markdown]
-# All six, for a finished run: the ray and the tracked frame are the frame nearest the middle of
-# the run that has depth.
-
-
-# %%
-def middle_frame(scene, ids):
-    """The position in ids nearest the middle whose frame has depth, from 2 on where there
-    are 3 frames (tracking's Eq. (12) needs two before); the first frame has depth."""
-    first = min(2, len(ids) - 1)
-    middle = len(ids) // 2
-    for gap in range(len(ids)):
-        for n in (middle - gap, middle + gap):
-            if not first <= n < len(ids):
-                continue
-            depth = read_frame(scene, ids[n])[1]
-            if (depth > 0).any():
-                return n
-    return 0
-
-
-def write_figures(model, cfg, scene, ids, est, out_dir):
-    """The six figures of the run in out_dir (its map, poses est (N, 4, 4) of frames ids, and
-    steps.txt) as figures/NAME.png -> the names drawn. The map is read, never changed."""
-    steps = read_steps(os.path.join(out_dir, "steps.txt"))
-    n = middle_frame(scene, ids)  # the ray's and the tracked frame
-
-    figures = {
-        "factor_grids": figure_of_grids(model, cfg, scene, ids, est),
-        "ray": figure_of_ray(model, cfg, scene, ids, est, n),
-        "tracking": figure_of_tracking(model, cfg, scene, ids, est, n),
-        "window": figure_of_window(cfg, scene, ids, est, steps),
-        "glance": figure_of_glance(scene, ids, est, steps),
-        "model_size": figure_of_model_size(cfg, scene.bound),
-    }
-
-    drawn = {name: fig for name, fig in figures.items() if fig is not None}
-    for name, fig in drawn.items():
-        save_figure(fig, os.path.join(out_dir, "figures", f"{name}.png"), cfg.picture_dpi)
-    return list(drawn)
-
-
 # %% [markdown]
 # ## Running a scene
 #
@@ -2983,6 +1903,15 @@ def pick_device(name):
         name = have[0]
     need(available.get(name.split(":")[0]), f"--device {name}: not available here (have {have})")
     return torch.device(name)
+
+
+def scene_model(cfg, bound, device):
+    """A SceneModel over bound (3, 2) on device, with the lookup a run there uses: on a CPU the
+    stacked one (the same values, faster), elsewhere the paper's trilinear."""
+    lookup = trilinear
+    if device.type == "cpu":
+        lookup = cpu_lookup(cfg.lookup_split)
+    return SceneModel(cfg, bound, lookup).to(device)
 
 
 def show_loss(loss, none="-"):
@@ -3029,6 +1958,7 @@ def write_traj(path, scene, ids, poses):
 def write_traj_gt(path, scene, ids):
     """traj_gt.txt beside traj_est.txt: the frames with finite ground truth -> their mask (N,)."""
     gt = scene.poses[ids]
+
     ok = np.isfinite(gt).all((1, 2))
     write_traj(path, scene, np.array(ids)[ok], gt[ok])
     return ok
@@ -3045,6 +1975,7 @@ def speed_metrics(cfg, steps, wall):
     """ms per tracking and mapping iteration and frames per second of a run's Steps."""
     track_s = sum(step.track_s for step in steps)
     map_s = sum(step.map_s for step in steps)
+
     track_n = 0
     map_n = 0
     for n, step in enumerate(steps):
@@ -3052,6 +1983,7 @@ def speed_metrics(cfg, steps, wall):
             track_n += track_iters(cfg, n)
         if step.map_loss is not None:
             map_n += cfg.map_iters_first if n == 0 else cfg.map_iters
+
     return {
         "wall_s": wall,
         "fps": len(steps) / wall,
@@ -3070,8 +2002,8 @@ def run(cfg, scene, out_dir, log=print):
     ids = frame_ids(cfg, scene)
     torch.manual_seed(cfg.seed)  # the decoders' initialisation
     gen = torch.Generator(device).manual_seed(cfg.seed)
-    lookup = cpu_lookup(cfg.lookup_split) if device.type == "cpu" else trilinear
-    model = SceneModel(cfg, scene.bound, lookup).to(device)
+    model = scene_model(cfg, scene.bound, device)
+
     n_params = sum(p.numel() for p in model.parameters())
     log(f"{scene.name}: {len(ids)} frames, {scene.W}x{scene.H}, {device}, {n_params:,} parameters;"
         f" frame 1 is mapped {cfg.map_iters_first} iterations first")
@@ -3088,6 +2020,7 @@ def run(cfg, scene, out_dir, log=print):
     keyframes = {}
     warned = False
     start = time.perf_counter()
+
     os.makedirs(out_dir, exist_ok=True)
     traj = open(os.path.join(out_dir, "traj_tracked.txt"), "w")
     lines = open(os.path.join(out_dir, "steps.txt"), "w")
@@ -3098,9 +2031,11 @@ def run(cfg, scene, out_dir, log=print):
             done.append(step)
             if step.keyframes is not None:
                 keyframes = step.keyframes
+
             dist = np.nan
             if gt is not None:
                 dist = 100 * np.linalg.norm(tracked[-1][:3, 3] - gt[n, :3, 3])
+
             traj.write(tum_line(scene.timestamps[ids[n]], tracked[-1]) + "\n")
             lines.write(step_line(n, step, dist) + "\n")
             traj.flush()  # an interrupted run keeps what it did
@@ -3132,8 +2067,8 @@ def run(cfg, scene, out_dir, log=print):
 # ## The command line
 #
 # One flag a `Config` field, its comment as the help; `scene.json`'s `config` sets fields, flags
-# override that. `main` runs a scene, reconstructs, and writes the metrics and figures; bad input
-# exits with status 2 and one line. The last cell runs `main` only when Python runs this file as a
+# override that. `main` runs a scene and writes the metrics and the map, from which
+# `data/evaluate.py` reconstructs, evaluates and draws; bad input exits with status 2 and one line. The last cell runs `main` only when Python runs this file as a
 # program, not when a notebook kernel runs the cells.
 
 
@@ -3146,9 +2081,11 @@ def field_notes():
         source = inspect.getsource(Config)
     except (OSError, TypeError):
         return {}, {}
+
     notes = {}
     sections = {}
     section = None
+
     for line in source.splitlines():
         line = line.strip()
         if line.startswith("# -- "):
@@ -3183,6 +2120,7 @@ def build_parser():
         description="DF-SLAM, one file: track and map an RGB-D scene.",
         usage="%(prog)s --scene DIR [--out DIR] [the flags below, each a Config field]",
     )
+
     ap.add_argument("--scene", required=True, help="scene folder (results/, scene.json, ...)")
     ap.add_argument("--out", help="output folder (default out/<scene name>)")
 
@@ -3220,11 +2158,13 @@ def as_config(values, source="config"):
     defaults = {f.name: f.default for f in dataclasses.fields(Config)}
     unknown = sorted(set(values) - set(defaults))
     need(not unknown, f"{source}: unknown config key(s) {unknown}")
+
     try:
         fields = {k: field_value(defaults[k], v) for k, v in values.items()}
         cfg = Config(**fields)
     except (TypeError, ValueError) as e:
         raise InputError(f"{source}: {e}") from None
+
     need(len(cfg.basis_dims) == len(cfg.basis_resos) == len(cfg.freq_bands),
          f"{source}: basis_dims, basis_resos and freq_bands: one value a level")
     need(cfg.tracker in ("adam", "lm"), f"{source}: tracker is 'adam' or 'lm', not {cfg.tracker!r}")
@@ -3244,31 +2184,36 @@ def save_map(path, model, cfg, est):
     torch.save(saved, path)
 
 
-def load_map(path):
-    """Rebuild (model, cfg, poses (N, 4, 4)) from a run's map.pt, on the CPU, ready to render."""
+def load_map(path, device=None):
+    """Rebuild (model, cfg, poses (N, 4, 4)) from a run's map.pt, ready to render: on device
+    (None: the run's own, cfg.device), with the lookup a run there uses (scene_model)."""
     saved = torch.load(path, map_location="cpu", weights_only=True)
+
     cfg = as_config(json.loads(saved["config"]))
-    model = SceneModel(cfg, saved["state"]["geo.bound"].numpy())
+    model = scene_model(cfg, saved["state"]["geo.bound"], pick_device(device or cfg.device))
     model.load_state_dict(saved["state"])
     return model, cfg, saved["poses"].numpy()
 
 
 # %%
 def summary(m, name, out):
-    """The closing table: a row like the paper's Table 1 (+ PSNR, ATE), then speed and size."""
-    cols = [k for k in ("depth_l1_cm", "psnr_db", "ate_rmse_cm") if k in m]
-    header = f"  {'scene':<10}" + "".join(f"{k:>15}" for k in cols)
-    row = f"  {name:<10}" + "".join(f"{m[k]:>15.3f}" for k in cols)
+    """The closing lines: the ATE of the final trajectory and as tracked (with ground truth),
+    then speed and size, and where the mesh, the re-rendered views and the figures come from."""
     speed = (f"  tracking {m['track_ms_per_iter']:.1f} ms/iter, mapping "
              f"{m['map_ms_per_iter']:.1f} ms/iter, {m['fps']:.2f} frames/s, "
-             f"{m['wall_s']:.1f} s in all")
+             f"{m['wall_s']:.1f} s the loop")
     size = (f"  {m['n_params']:,} parameters ({m['n_params_2e20']:.2f} x 2^20, "
             f"the paper's Table 5 'MB')")
-    lines = ["", header, row, "", speed, size]
-    if "tracked_ate_rmse_cm" in m:
-        lines.insert(3, f"  ATE of the final trajectory (traj_est.txt); as tracked "
-                        f"(traj_tracked.txt) {m['tracked_ate_rmse_cm']:.3f} cm")
-    return "\n".join(lines + [f"  written to {out}/"])
+
+    lines = ["", speed, size]
+    if "ate_rmse_cm" in m:
+        ate_line = (f"  {name}: ATE RMSE {m['ate_rmse_cm']:.3f} cm, the final trajectory "
+                    f"(traj_est.txt); as tracked (traj_tracked.txt) "
+                    f"{m['tracked_ate_rmse_cm']:.3f} cm")
+        lines.insert(1, ate_line)
+    lines.append(f"  written to {out}/; the mesh, re-rendered views and figures: "
+                 f"python data/evaluate.py {out}")
+    return "\n".join(lines)
 
 
 def write_json(path, value):
@@ -3289,24 +2234,14 @@ def main(argv=None):
         os.makedirs(out, exist_ok=True)
         write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
 
-        start = time.perf_counter()
         m, model, est = run(cfg, scene, out)
-        m["scene"] = os.path.abspath(scene_dir)  # for data/evaluate.py
-        write_json(os.path.join(out, "metrics.json"), m)  # kept if what follows fails
-        save_map(os.path.join(out, "map.pt"), model, cfg, est)  # so is the map
-
-        views = len(range(0, len(est), cfg.eval_every))
-        print(f"reconstruction: the mesh at {cfg.mesh_voxel} m, {views} views re-rendered")
-        ids = frame_ids(cfg, scene)
-        m.update(reconstruct(cfg, scene, ids, model, est, out))
-        m["wall_s"] = time.perf_counter() - start  # tracking, mapping and the outputs
+        m["scene"] = os.path.abspath(scene_dir)  # for the tools in data/
         write_json(os.path.join(out, "metrics.json"), m)
-        drawn = write_figures(model, cfg, scene, ids, est, out)
+        save_map(os.path.join(out, "map.pt"), model, cfg, est)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    print(f"figures: {', '.join(drawn)} in {out}/figures/")
     print(summary(m, scene.name, out))
     return 0
 

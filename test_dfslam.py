@@ -30,6 +30,11 @@ from scipy.spatial.transform import Rotation
 import dfslam
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "data"))  # the tools beside dfslam.py, which import it
+import evaluate  # noqa: E402  (data/evaluate.py)
+import figures  # noqa: E402  (data/figures.py)
+import reconstruct  # noqa: E402  (data/reconstruct.py)
+
 TINY = os.path.join(HERE, "data", "tiny")
 ROOM0 = [[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]]  # the authors' Replica room0 bound (m)
 K_SMALL = (50.0, 50.0, 31.5, 23.5)  # a 64 x 48 camera
@@ -38,8 +43,7 @@ FIGURES = sorted(["factor_grids", "ray", "tracking", "window", "glance", "model_
 
 # ---- fixtures and the slow, obvious versions -------------------------------------------------
 def data_script(name):
-    """Import data/<name>.py (the converters, make_tiny and evaluate are scripts)."""
-    sys.path.insert(0, os.path.join(HERE, "data"))  # they import data/scene_layout.py
+    """Import data/<name>.py afresh (the converters, make_tiny and the benchmark are scripts)."""
     path = os.path.join(HERE, "data", f"{name}.py")
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
@@ -71,9 +75,10 @@ def quiet(message):
 @pytest.fixture
 def spy(monkeypatch):
     """spy("name") records each call of dfslam.name (its arguments by name) and still runs it;
-    spy("name", fake) runs fake instead. Returns the list of calls."""
-    def install(name, fake=None):
-        real = inspect.unwrap(getattr(dfslam, name))  # not an earlier spy
+    spy("name", fake) runs fake instead; module=figures (say) spies on a tool of data/.
+    Returns the list of calls."""
+    def install(name, fake=None, module=dfslam):
+        real = inspect.unwrap(getattr(module, name))  # not an earlier spy
         signature = inspect.signature(real)
         calls = []
 
@@ -81,7 +86,7 @@ def spy(monkeypatch):
             calls.append(signature.bind(*args, **kwargs).arguments)
             return (fake or real)(*args, **kwargs)
         wrapper.__wrapped__ = real
-        monkeypatch.setattr(dfslam, name, wrapper)
+        monkeypatch.setattr(module, name, wrapper)
         return calls
     return install
 
@@ -114,7 +119,7 @@ def tiny_run(tmp_path_factory):
     """The README's command on data/tiny (CPU), then data/evaluate.py on what it wrote."""
     out = str(tmp_path_factory.mktemp("tiny"))
     assert dfslam.main(["--scene", TINY, "--out", out, "--device", "cpu"]) == 0
-    assert data_script("evaluate").main([out]) == 0
+    assert evaluate.main([out]) == 0
     with open(os.path.join(out, "metrics.json")) as f:
         metrics = json.load(f)
     return dfslam.load_scene(TINY), metrics, out
@@ -1271,7 +1276,7 @@ def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map
     T, loss = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
     calls = list(calls)  # the tracker's calls, not this test's below
     truth = gt.double().numpy()
-    trans_cm, rot_deg = dfslam.pose_error(T.double().numpy(), truth)
+    trans_cm, rot_deg = figures.pose_error(T.double().numpy(), truth)
     assert trans_cm < 0.1
     assert rot_deg < 0.1
     assert is_rotation(T[:3, :3])
@@ -1290,7 +1295,7 @@ def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map
 
     adam = dataclasses.replace(cfg, tracker="adam", track_iters=12)
     T_adam, _ = dfslam.track(model, adam, scene.K, colour, depth, start, torch.Generator())
-    adam_cm, _ = dfslam.pose_error(T_adam.double().numpy(), truth)
+    adam_cm, _ = figures.pose_error(T_adam.double().numpy(), truth)
     assert adam_cm > 10 * trans_cm
 
 
@@ -1437,9 +1442,9 @@ def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(
     assert "track out of bound" in dfslam.frame_line(2, 40, step, 10.0, 60)
 
     est = np.stack([away.double().numpy()] * 3)  # the tracking figure of such a frame: none
-    assert dfslam.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is None
+    assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is None
     est[:] = scene.poses[:3]
-    assert dfslam.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is not None
+    assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is not None
 
 
 def test_a_run_whose_frames_see_nothing_warns_once_naming_the_bound(tmp_path):
@@ -2266,10 +2271,20 @@ def test_slow_no_ground_truth_no_bound_and_a_frame_without_depth(tmp_path, capsy
     assert "no depth" in out
     metrics = json.load(open(tmp_path / "o" / "metrics.json"))
     assert "ate_rmse_cm" not in metrics
-    assert "psnr_db" in metrics
     first = np.array((tmp_path / "o" / "traj_est.txt").read_text().split()[:8], float)
     assert np.allclose(first[1:], [0, 0, 0, 0, 0, 0, 1])  # the identity: the map's origin
     assert not (tmp_path / "o" / "traj_gt.txt").exists()
+
+    # The evaluation of such a run: the mesh, the views and the figures, nothing scored against
+    # a truth it does not have, and no trajectory picture (it shows the truth beside).
+    assert evaluate.main([str(tmp_path / "o")]) == 0
+    out = capsys.readouterr().out
+    assert "accuracy and completion not scored" in out
+    metrics = json.load(open(tmp_path / "o" / "metrics.json"))
+    assert "psnr_db" in metrics and "acc_cm" not in metrics
+    assert (tmp_path / "o" / "mesh.ply").exists()
+    assert (tmp_path / "o" / "figures" / "ray.png").exists()
+    assert not (tmp_path / "o" / "trajectory.png").exists()
 
 
 # ---- The trajectory: ATE and TUM files -------------------------------------------------------
@@ -2324,22 +2339,6 @@ def test_the_alignment_of_a_planar_trajectory_is_a_rotation_not_a_reflection():
     assert dfslam.ate(est, gt)["ate_rmse_cm"] < 1e-8
 
 
-def test_the_trajectory_picture_looks_down_the_cameras_up_axis():
-    """A camera turning in place (fr1/rpy) moves more in height than along one floor axis: the
-    top view still shows the floor's two axes, the ones other than the cameras' up."""
-    t = np.linspace(0, 2 * np.pi, 30)
-    gt = np.stack([0.02 * np.cos(t), 0.2 * np.sin(t), 1.5 + 0.1 * np.sin(3 * t)], 1)  # z is up
-    upright = np.tile(np.eye(4), (30, 1, 1))
-    upright[:, :3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # looks along +y, image down is -z
-    upright[:, :3, 3] = gt
-    up = dfslam.up_axis(upright)
-    assert up == 2
-    fig = dfslam.draw_trajectory(gt + 0.01, gt, up)
-    ax = fig.axes[0]
-    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "y [m]")
-    np.testing.assert_allclose(ax.lines[0].get_xydata(), gt[:, :2])
-
-
 def test_tum_line_round_trips_with_a_scalar_last_quaternion():
     for seed in range(20):
         T = np.eye(4)
@@ -2367,813 +2366,6 @@ def test_the_steps_log_keeps_six_significant_digits():
     line = dfslam.step_line(7, step, 12.3456789)
     columns = np.array(line.split(), float)
     assert columns.tolist() == [7, 0.123457, 12.3457, 1.23457e-05, 2500, 12.3457]
-
-
-# ---- Reconstruction: mesh, culling, re-rendered views, pictures ------------------------------
-TRIANGLE = np.array([  # a 10 cm triangle at the origin, in z = 0
-    [0, 0, 0],
-    [0.1, 0, 0],
-    [0, 0.1, 0],
-])
-
-
-class Sphere(torch.nn.Module):
-    """An analytic SDF standing in for SceneModel: a sphere, coloured by position."""
-
-    def __init__(self, centre, radius):
-        super().__init__()
-        self.centre = torch.nn.Parameter(torch.tensor(centre))
-        self.radius = radius
-        self.app = torch.nn.Identity()
-        self.color_decoder = torch.nn.Sigmoid()
-
-    def sdf(self, x):
-        return (x - self.centre).norm(dim=-1) - self.radius
-
-
-def test_mesh_of_an_analytic_sphere_is_within_half_a_voxel():
-    evaluate = data_script("evaluate")
-    voxel = 0.05
-    centre = np.array([0.1, -0.05, 0.2])
-    radius = 0.4
-    bound = np.array([[-0.6, 0.8], [-0.7, 0.6], [-0.5, 0.9]])
-    sphere = Sphere(centre.tolist(), radius)
-    verts, faces, rgb = dfslam.extract_mesh(sphere, bound, voxel, 4096)
-    on_mesh = evaluate.sample_surface(verts, faces, 50_000, 0)
-    accuracy = np.abs(np.linalg.norm(on_mesh - centre, axis=1) - radius).mean()
-    assert accuracy < voxel / 2
-    d = np.random.default_rng(1).normal(size=(20_000, 3))
-    on_sphere = centre + radius * d / np.linalg.norm(d, axis=1, keepdims=True)
-    assert cKDTree(on_mesh).query(on_sphere)[0].mean() < voxel / 2  # completion
-    a, b, c = (verts[faces[:, k]] for k in range(3))
-    normal = np.cross(b - a, c - a)
-    from_centre = (a + b + c) / 3 - centre
-    outward = (normal * from_centre).sum(1) > -1e-12
-    assert outward.all()  # faces wind so their normals point into free space
-    assert rgb.dtype == np.uint8
-    assert rgb.shape == verts.shape
-
-
-def test_culling_keeps_what_a_camera_saw_and_drops_the_rest():
-    depth = np.full((48, 64), 2.0)  # a wall 2 m in front of the identity camera
-    tri = TRIANGLE
-    verts = np.concatenate([
-        tri + [0, 0, 1.5],  # in view, in front of the wall: kept
-        tri + [0, 0, -1.0],  # behind the camera: dropped
-        tri + [0, 0, 2.5],  # hidden behind the wall by more than tr: dropped
-        tri + [0, 0, 2.03],  # on the wall within tr: kept
-    ])
-    faces = np.arange(12).reshape(4, 3)
-    used, kept = dfslam.cull_unseen(verts, faces, [(np.eye(4), depth)], K_SMALL, tr=0.06)
-    depths = verts[used][kept][:, 0, 2]
-    assert np.allclose(depths, [1.5, 2.03])
-
-
-def test_culling_reads_the_depth_at_the_projections_nearest_pixel():
-    """A vertex projecting to (2.6, 1.4) reads pixel (3, 1), the nearest: seen there, where
-    pixel (2, 1), the one truncation would read, has no depth."""
-    depth = np.zeros((4, 6))
-    depth[:, 3] = 2.0
-    K = (10.0, 10.0, 0.0, 0.0)
-    vertex = [2.6 * 2.0 / 10, 1.4 * 2.0 / 10, 2.0]
-    verts = np.array([vertex] * 3)
-    used, kept = dfslam.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
-    assert len(kept) == 1
-    depth[:, 3] = 0
-    depth[:, 2] = 2.0  # now only the truncated pixel has depth: unseen
-    used, kept = dfslam.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
-    assert len(kept) == 0
-
-
-def test_culling_through_a_turned_camera():
-    """A camera yawed 40 degrees: a triangle it sees is kept, one the unturned camera would see
-    is dropped (R and R^T differ, so the projection must use the right one)."""
-    depth = np.full((48, 64), 9.0)
-    c2w = yawed(40, [0, 0, 0]).double().numpy()
-    tri = TRIANGLE
-    ahead = c2w[:3, :3] @ [0, 0, 2.0]  # 2 m along the turned optical axis
-    mirror = c2w[:3, :3].T @ [0, 0, 2.0]  # where R^T would put it: 80 degrees off, outside
-    verts = np.concatenate([tri + ahead, tri + mirror])
-    faces = np.arange(6).reshape(2, 3)
-    used, kept = dfslam.cull_unseen(verts, faces, [(c2w, depth)], K_SMALL, tr=0.06)
-    assert np.allclose(verts[used][kept].reshape(-1, 3), tri + ahead)
-
-
-def write_other_ply(path):
-    """Another writer's layout: double positions, float normals, uchar rgba, uint indices."""
-    names = [*"xyz", "nx", "ny", "nz", "red", "green", "blue", "alpha"]
-    types = ["double"] * 3 + ["float"] * 3 + ["uchar"] * 4
-    numpy_types = {"double": "<f8", "float": "<f4", "uchar": "u1"}
-    v = np.zeros(3, [(n, numpy_types[t]) for n, t in zip(names, types)])
-    v["x"] = [0, 1, 0]
-    v["y"] = [0, 0, 2]
-    v["red"] = [10, 20, 30]
-    f = np.zeros(1, [("n", "u1"), ("i", "<u4", 3)])
-    f["n"] = 3
-    f["i"] = [0, 1, 2]
-    props = "".join(f"property {t} {n}\n" for t, n in zip(types, names))
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment other\nelement vertex 3\n"
-              f"{props}element face 1\nproperty list uchar uint vertex_indices\nend_header\n")
-    path.write_bytes(header.encode() + v.tobytes() + f.tobytes())
-
-
-def test_ply_write_read_round_trip_and_other_binary_layouts(tmp_path):
-    read_ply = dfslam.read_ply
-    rng = np.random.default_rng(0)
-    verts = rng.normal(size=(50, 3)).astype(np.float32)
-    faces = rng.integers(0, 50, size=(80, 3))
-    colours = rng.integers(0, 256, size=(50, 3)).astype(np.uint8)
-    dfslam.write_ply(tmp_path / "m.ply", verts, faces, colours)
-    v, f, c = read_ply(tmp_path / "m.ply")
-    assert (v == verts).all()
-    assert (f == faces).all()
-    assert (c == colours).all()
-    dfslam.write_ply(tmp_path / "plain.ply", verts, faces)  # no colours (mesh_gt.ply)
-    v, f, c = read_ply(tmp_path / "plain.ply")
-    assert (v == verts).all()
-    assert (f == faces).all()
-    assert c is None
-
-    write_other_ply(tmp_path / "o.ply")
-    v, f, c = read_ply(tmp_path / "o.ply")
-    assert np.allclose(v, [
-        [0, 0, 0],
-        [1, 0, 0],
-        [0, 2, 0],
-    ])
-    assert f.tolist() == [[0, 1, 2]]
-    assert c[:, 0].tolist() == [10, 20, 30]
-
-    (tmp_path / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
-    with pytest.raises(dfslam.InputError, match="not a binary little-endian PLY"):
-        read_ply(tmp_path / "a.ply")
-
-
-def test_a_face_is_culled_only_when_no_vertex_of_its_was_seen():
-    depth = np.full((48, 64), 2.0)
-    seen = np.array([0.0, 0.0, 1.5])  # in front of the identity camera
-    behind = np.array([0.0, 0.0, -1.0])  # behind it
-    verts = np.stack([
-        seen, behind + [0.1, 0, 0], behind + [0, 0.1, 0],  # one vertex seen: kept whole
-        behind, behind + [0.2, 0, 0], behind + [0, 0.2, 0],  # none: dropped
-    ])
-    faces = np.array([[0, 1, 2], [3, 4, 5]])
-    used, kept = dfslam.cull_unseen(verts, faces, [(np.eye(4), depth)], K_SMALL, tr=0.06)
-    assert used.tolist() == [0, 1, 2]
-    assert kept.tolist() == [[0, 1, 2]]
-
-
-class Grey(torch.nn.Module):
-    """The colour decoder's stand-in: 0.5 for every vertex, 127.5 on 8 bits."""
-
-    def forward(self, f):
-        return torch.full_like(f, 0.5)
-
-
-def test_mesh_vertex_colours_are_rounded_to_8_bits_not_truncated():
-    sphere = Sphere([0.0, 0.0, 0.0], 0.3)
-    sphere.color_decoder = Grey()
-    bound = np.array([[-0.5, 0.5]] * 3)
-    _, _, rgb = dfslam.extract_mesh(sphere, bound, 0.1, 4096)
-    assert len(rgb) and (rgb == 128).all()
-
-
-def test_map_pt_keeps_the_runs_own_config_so_load_map_rebuilds_a_non_default_run(tmp_path):
-    cfg = dataclasses.replace(small_cfg(), geo_hidden=0, basis_dims=(6, 6, 6),
-                              basis_resos=(16, 24, 32), freq_bands=(2.0, 4.0, 8.0),
-                              coeff_reso=8, shared_grids=True)
-    bound = [[-1.0, 1.0], [-0.5, 0.5], [0.0, 2.0]]
-    torch.manual_seed(0)
-    model = dfslam.SceneModel(cfg, bound)
-    est = np.tile(np.eye(4), (3, 1, 1))
-    dfslam.save_map(str(tmp_path / "map.pt"), model, cfg, est)
-    loaded, cfg2, poses = dfslam.load_map(str(tmp_path / "map.pt"))
-    assert cfg2 == cfg
-    assert np.array_equal(poses, est)
-    x = torch.rand(20, 3) * 0.5
-    with torch.no_grad():
-        torch.testing.assert_close(loaded.sdf(x), model.sdf(x))
-
-
-def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
-        tmp_path, spy):
-    """rerender_views, its rendering faked: colour off by 0.1 everywhere (MSE 0.01 -> 20 dB),
-    depth off by 2 cm; pixels without depth count in neither."""
-    scene = dfslam.load_scene(TINY)
-    cfg = dfslam.as_config({**scene.config, "eval_every": 1, "n_pictures": 1})
-    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
-
-    def off(model, cfg, K, c2w, depth, gen):
-        measured = (depth > 0)[..., None]
-        colour = torch.where(measured, 0.5, 1.0).expand(*depth.shape, 3)  # 0.6 off: no depth
-        return colour, torch.where(depth > 0, depth + 0.02, 5.0)  # 5 m where nothing measured
-
-    read_frame = dfslam.read_frame
-
-    def grey(scene, i):
-        colour, depth = read_frame(scene, i)
-        depth[:10] = 0  # no depth: left out
-        return torch.full_like(colour, 0.4), depth
-    rendered = spy("render_image", off)
-    spy("read_frame", grey)
-    ids = [0, 1]
-    est = scene.poses[ids]
-    model = torch.nn.Linear(1, 1)  # only its device is read
-    metrics = dfslam.rerender_views(model, cfg, scene, ids, est, str(tmp_path))
-    assert metrics["psnr_db"] == pytest.approx(20.0, abs=1e-4)
-    assert metrics["depth_l1_cm"] == pytest.approx(2.0, abs=1e-4)
-
-    # Every eval_every-th view from the first on, each at its own estimated pose.
-    rendered.clear()
-    ids = [0, 2, 4, 6, 8]
-    every_2nd = dataclasses.replace(cfg, eval_every=2)
-    dfslam.rerender_views(model, every_2nd, scene, ids, scene.poses[ids], str(tmp_path))
-    poses = [c["c2w"].double().numpy() for c in rendered]
-    np.testing.assert_allclose(poses, scene.poses[[0, 4, 8]], atol=1e-6)
-
-
-# ---- Figures: each equation at work ----------------------------------------------------------
-def test_a_view_figure_shows_input_rendering_and_their_errors():
-    H, W = 6, 8
-    colour = np.full((H, W, 3), 0.5)
-    rgb = colour.copy()
-    rgb[0, 0] = 0.0  # one pixel off by 0.5
-    depth = np.full((H, W), 2.0)
-    depth[5, 7] = 0  # no depth: blank in the depth panels
-    d_hat = depth + 0.03
-    fig = dfslam.draw_view(colour, rgb, depth, d_hat, 0.06, frame=4)
-    panels = [ax for ax in fig.axes if ax.images and ax.get_title()]
-    shown = {ax.get_title(): ax.images[0] for ax in panels}
-    assert len(shown) == 6
-    error = shown["|colour error| (mean of R, G, B)"].get_array()
-    assert error[0, 0] == pytest.approx(0.5) and error[1, 1] == 0
-    depth_error = shown["|depth error| [cm]"]
-    assert np.ma.getdata(depth_error.get_array())[0, 0] == pytest.approx(3.0)
-    assert np.isnan(np.ma.getdata(depth_error.get_array())[5, 7])
-    assert depth_error.get_clim() == (0, pytest.approx(12.0))  # 2 tr in cm
-    assert len(fig.axes) == 6 + 4  # four colour bars: errors and depths
-
-
-def test_the_ray_figure_is_eq_2_to_4_of_the_samples_training_draws(tiny_model):
-    """ray_profile's samples are those render_pixels draws with the same generator; its
-    weights are sdf_to_weights of its s, alpha * transmittance, and sum as Eq. (3) says
-    (1 - prod (1 - alpha), up to the 1e-10 guard); its bands are sample_masks'."""
-    scene, cfg, model = tiny_model
-    colour, depth, T = tiny_frame(scene, 0)
-    u, v = dfslam.central_pixel(depth)
-    assert depth[v, u] > 0
-    g = torch.Generator().manual_seed(3)
-    r = dfslam.ray_profile(model, cfg, scene.K, depth, T, (u, v), g)
-    uv = torch.tensor([[u, v]], dtype=torch.float32)
-    rays_o, rays_d = dfslam.pixel_rays(uv, scene.K, T[None])
-    with torch.no_grad():
-        _, d_hat, sdf, z = dfslam.render_pixels(model, cfg, rays_o, rays_d, depth[v, u][None],
-                                                torch.Generator().manual_seed(3))
-    assert np.array_equal(r.z, z[0].numpy())
-    assert np.array_equal(r.sdf, sdf[0].numpy())
-    weights = dfslam.sdf_to_weights(torch.tensor(r.sdf)[None], cfg.beta)[0].numpy()
-    assert np.array_equal(r.weights, weights)
-    assert np.allclose(r.weights, r.alpha * r.trans)
-    assert r.trans[0] == 1
-    assert r.weights.sum() == pytest.approx(1 - np.prod(1 - r.alpha), abs=1e-6)  # Eq. (3)
-    assert r.depth == pytest.approx((r.weights * r.z).sum(), rel=1e-6)  # Eq. (4)
-    assert r.depth == pytest.approx(d_hat.item(), rel=1e-6)
-    nodes = dfslam.z_nodes(depth[v, u][None], n_strat=cfg.n_strat, n_surf=cfg.n_surf,
-                           far=cfg.strat_far, halfwidth=cfg.surf_halfwidth, tr=cfg.tr)[0]
-    surface_nodes = nodes.sort().values.numpy()[r.surface]  # the samples jittered from them
-    assert np.allclose(surface_nodes, nodes[cfg.n_strat:].numpy())
-    bands = dfslam.sample_masks(z, depth[v, u][None], tr=cfg.tr, centre_band=cfg.centre_band)
-    for mine, theirs in zip((r.free, r.centre, r.tail), bands):
-        assert np.array_equal(mine, theirs[0].numpy())
-
-
-def displaced_frame_2(tiny_model):
-    """Frame 2 of data/tiny with its true pose, and a start 1.5 cm from it; the Config with the
-    authors' Adam as the tracker."""
-    scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
-    colour, depth, gt = tiny_frame(scene, 2)
-    start = gt.clone()
-    start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
-    return cfg, colour, depth, gt, start
-
-
-def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tracks(tiny_model):
-    scene, _, model = tiny_model
-    cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
-    starts = {"a guess": start, "the truth": gt}
-    trace = dfslam.tracking_trace(model, cfg, scene.K, (colour, depth), starts, gt.numpy(),
-                                  iters=6, seed=5)
-    assert trace.loss.shape == trace.trans_cm.shape == (2, 6)
-    assert (trace.kept == trace.loss.argmin(1)).all()
-    for k, T_init in enumerate(starts.values()):
-        T, loss = dfslam.track(model, cfg, scene.K, colour, depth, T_init,
-                               torch.Generator().manual_seed(5), iters=6)
-        kept = trace.kept[k]
-        assert loss == pytest.approx(trace.loss[k, kept])
-        best = dfslam.orthonormalize(torch.tensor(trace.poses[k, kept]).float())
-        torch.testing.assert_close(T, best)
-    offset_cm = 100 * math.sqrt(0.01 ** 2 + 0.01 ** 2 + 0.005 ** 2)
-    assert trace.trans_cm[0, 0] == pytest.approx(offset_cm, rel=1e-4)
-    assert trace.rot_deg[1, 0] == pytest.approx(0, abs=0.05)  # from the truth: arccos(~1)
-
-
-def test_the_window_figure_shows_the_window_map_keyframe_chooses(tiny_model, spy):
-    scene, cfg, model = tiny_model
-    keyframes = []
-    for i in (0, 4, 8, 12, 16):
-        colour, depth, T = tiny_frame(scene, i)
-        keyframes.append(dfslam.make_keyframe(colour, depth, T, scene.depth_scale))
-    cfg = dataclasses.replace(cfg, map_window=4)
-    w = dfslam.window_choice(cfg, scene.K, keyframes, [0, 4, 8, 12, 16],
-                             torch.Generator().manual_seed(1))
-    assert w.window == dfslam.select_window(torch.tensor(w.overlap), 4)
-    assert len(w.window) == 3 and w.window[-1] == 3  # 2 co-visible + the last keyframe
-
-    def keep(model, cfg, K, frames, gen, *, iters, n_fixed):
-        return torch.stack([f.c2w for f in frames]), 0.0
-    calls = spy("map_window", keep)
-    dfslam.map_keyframe(model, cfg, scene.K, keyframes[:-1], keyframes[-1],
-                        torch.Generator().manual_seed(1))
-    chosen = calls[0]["frames"][:-1]
-    assert [[kf is f for kf in keyframes].index(True) for f in chosen] == w.window
-    assert np.allclose(w.centres[-1], keyframes[-1].c2w[:3, 3].numpy())
-
-
-def test_the_slice_height_finds_the_objects_and_the_mesh_section_lies_on_the_mesh():
-    rng = np.random.default_rng(0)
-    walls = rng.uniform(0, 2.4, 5000)  # upright surface at every height
-    objects = rng.uniform(0.42, 0.46, 400)  # and some more at 0.42-0.46 m
-    assert dfslam.slice_height(np.concatenate([walls, objects])) == pytest.approx(0.44, abs=0.03)
-
-    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
-    segments = dfslam.mesh_section(verts, faces, 2, 0.3)  # (M, 2, 3)
-    assert len(segments) > 100
-    assert np.allclose(segments[..., 2], 0.3)
-    ends = segments.reshape(-1, 3)
-    nearest = cKDTree(verts).query(ends)[0]
-    assert nearest.max() < 0.03  # on the mesh's edges: within an edge of a vertex (2 cm voxels)
-
-
-def test_upright_heights_keep_walls_and_drop_floors():
-    """A camera 1.5 m up in a z-up world, 2 m from a wall ahead of it, then 2 m above a floor."""
-    depth = torch.full((48, 64), 2.0)
-    level = torch.tensor([  # columns: camera x right, y down (-z), z forward (+y)
-        [1.0, 0, 0, 0],
-        [0, 0, 1, 0],
-        [0, -1, 0, 1.5],
-        [0, 0, 0, 1],
-    ])
-    down = torch.tensor([  # looking straight down: camera z along -z
-        [1.0, 0, 0, 0],
-        [0, -1, 0, 0],
-        [0, 0, -1, 2.0],
-        [0, 0, 0, 1],
-    ])
-    assert dfslam.up_axis(level[None].numpy()) == 2
-    wall = dfslam.upright_heights(depth, level, K_SMALL, 2)
-    floor = dfslam.upright_heights(depth, down, K_SMALL, 2)
-    assert len(wall) == 47 * 63  # every pixel but the last row and column
-    assert len(floor) == 0
-    half = 2.0 * 24 / 50  # the wall's half-height in view
-    assert wall.min() > 1.5 - half - 1e-4
-    assert wall.max() < 1.5 + half
-
-
-def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
-    scene, cfg, model = tiny_model
-    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
-    g = dfslam.factor_slice(model, 2, 0.45, (verts, faces), pixels=40)
-    assert g.axes == (0, 1)
-    n_b, n_a = g.sdf.shape
-    assert n_a == 40 and n_b == round(40 * 2.8 / 3.4)
-    assert np.allclose(g.feature, g.basis_fine * g.coeff)
-    assert g.channels == (3, 17)  # the last channel of level 0 and of level 5
-    half = 3.4 / 80  # half a pixel
-    x = torch.tensor([[g.extent[0] + half, g.extent[2] + half, 0.45]])
-    with torch.no_grad():
-        assert g.sdf[0, 0] == pytest.approx(model.sdf(x).item(), abs=1e-5)
-        b = model.geo.basis_features(x)[0]
-        assert g.basis_coarse[0, 0] == pytest.approx(b[3].item(), abs=1e-5)
-    periods = model.geo.periods.tolist()
-    assert g.periods == pytest.approx((periods[0], periods[-1]))
-    assert g.section.shape[1:] == (2, 2)
-
-
-def test_the_model_size_curve_is_scene_models_count_and_a_dense_grids_grows_cubically():
-    cfg = small_cfg()
-    sides, ours, dense = dfslam.model_sizes(cfg, 0.05, sides=(1, 4, 16))
-    for side, n in zip(sides, ours):
-        assert n == n_params(dfslam.SceneModel(cfg, [[0, side]] * 3))
-    assert len(set(ours)) == 1  # Fig. 7: the same at every size
-    assert dense == pytest.approx([18 * 20 ** 3, 18 * 80 ** 3, 18 * 320 ** 3])  # 5 cm cells
-
-
-def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
-    path = tmp_path / "steps.txt"
-    steps = [dfslam.Step(torch.eye(4), None, 0.25, 0.0, 1.5),
-             dfslam.Step(torch.eye(4), 0.125, None, 0.02, 0.0)]
-    with open(path, "w") as f:
-        f.write(dfslam.STEPS_HEADER)
-        for n, step in enumerate(steps):
-            f.write(dfslam.step_line(n, step, 0.5 * n) + "\n")
-    columns = dfslam.read_steps(str(path))
-    assert list(columns["frame"]) == [0, 1]
-    assert np.isnan(columns["track_loss"][0]) and columns["track_loss"][1] == 0.125
-    assert columns["map_loss"][0] == 0.25 and np.isnan(columns["map_loss"][1])
-    assert list(columns["track_ms"]) == [0, 20]
-    assert list(columns["map_ms"]) == [1500, 0]
-    assert list(columns["dist_cm"]) == [0, 0.5]
-
-
-def synthetic_ray():
-    """A RayProfile of 12 samples with every loss band, rendered 3 cm in front of D."""
-    z = np.array([1.0, 1.3, 1.6, 1.9, 1.95, 1.99, 2.0, 2.01, 2.05, 2.1, 2.2, 2.3])
-    free = z < 2.0 - 0.06
-    centre = np.abs(z - 2.0) < 0.4 * 0.06
-    tail = (np.abs(z - 2.0) <= 0.06) & ~free & ~centre
-    values = [np.linspace(0, 1, 12)] * 4  # sdf, alpha, trans, weights: not drawn by band
-    return dfslam.RayProfile(z, np.arange(12) % 3 == 0, *values, free, centre, tail, 2.0, 1.97,
-                             0.06, 0.4)
-
-
-def test_the_ray_figure_draws_sum_w_z_at_the_rendered_depth_and_d_at_the_measured():
-    r = synthetic_ray()
-    fig = dfslam.draw_ray(r, "a ray")
-    for ax in fig.axes:
-        lines = {line.get_label(): line for line in ax.lines}
-        rendered = [line for label, line in lines.items() if "Eq. (4)" in label]
-        assert len(rendered) == 1
-        assert np.allclose(rendered[0].get_xdata(), r.depth)
-        assert np.allclose(lines["D, measured"].get_xdata(), r.depth_m)
-
-
-def test_each_sample_of_the_ray_figure_is_coloured_by_the_term_that_sees_it():
-    """The legend names each term's colour; the samples drawn in that colour are exactly the
-    ones its mask holds, in both columns."""
-    from matplotlib.colors import to_rgba
-    r = synthetic_ray()
-    fig = dfslam.draw_ray(r, "a ray")
-    masks = {
-        "free space, Eq. (9)": r.free,
-        "SDF centre band, Eq. (10)": r.centre,
-        "SDF tail, Eq. (10)": r.tail,
-        "no SDF term": ~(r.free | r.centre | r.tail),
-    }
-    assert all(mask.any() for mask in masks.values())
-    for ax in fig.axes[:2]:  # the top row: s at each sample
-        legend = {line.get_label(): to_rgba(line.get_color()) for line in ax.lines}
-        markers = [line for line in ax.lines if line.get_marker() in ("o", "D")]
-        for label, mask in masks.items():
-            drawn = [line.get_xdata() for line in markers
-                     if to_rgba(line.get_color()) == legend[label] and len(line.get_xdata())]
-            assert sorted(np.concatenate(drawn)) == sorted(r.z[mask]), label
-
-
-def test_the_central_pixel_is_the_valid_one_nearest_the_image_centre():
-    depth = torch.zeros(30, 50)  # H 30, W 50: centre (u, v) = (24.5, 14.5)
-    for v, u in ((14, 10), (5, 24), (20, 30)):
-        depth[v, u] = 1.0
-    best = min(((u - 24.5) ** 2 + (v - 14.5) ** 2, (u, v))
-               for v, u in torch.nonzero(depth > 0).tolist())[1]
-    assert dfslam.central_pixel(depth) == best == (30, 20)
-
-
-def test_the_tracking_figure_starts_where_the_run_would(tiny_model, spy):
-    """Eq. (12) on the two previous estimates, in their order, and the previous estimate."""
-    scene, cfg, model = tiny_model
-    ids = list(range(10))
-    est = scene.poses[ids].copy()
-    est[4, :3, 3] += [0.02, -0.01, 0.03]  # motion that is not uniform
-    calls = spy("tracking_trace", lambda *args, **kwargs: "trace")
-    spy("join_traces", lambda a, b: (a, b))
-    drawn = spy("draw_tracking", lambda *args: "drawn")
-    assert dfslam.figure_of_tracking(model, cfg, scene, ids, est, 5) == "drawn"
-    previous = torch.tensor(est[4], dtype=torch.float32)
-    before = torch.tensor(est[3], dtype=torch.float32)
-    assert [c["cfg"].tracker for c in calls] == ["adam", "lm"]  # both trackers, alike
-    for c in calls:
-        guess, last = c["starts"].values()
-        torch.testing.assert_close(guess, dfslam.const_velocity(previous, before))
-        torch.testing.assert_close(last, previous)
-        assert np.array_equal(c["gt"], scene.poses[5])
-    adam, lm = calls
-    assert adam["iters"] == cfg.track_iters * 3 // 2
-    assert lm["iters"] == cfg.lm_iters + cfg.lm_iters // 2
-    budgets = list(drawn[0]["budgets"].values())
-    assert budgets == [cfg.track_iters - 1, cfg.lm_iters]  # Adam never evaluates its last step
-
-
-def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped(tiny_model):
-    scene, _, model = tiny_model
-    cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
-    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=1.0)  # stops after its first step
-    frame = (colour, depth)
-    a_start = {"Adam, a": start}
-    b_start = {"Levenberg-Marquardt, a": start}
-    a = dfslam.tracking_trace(model, cfg, scene.K, frame, a_start, gt.numpy(), iters=4, seed=5)
-    b = dfslam.tracking_trace(model, lm, scene.K, frame, b_start, gt.numpy(), iters=4, seed=5)
-    assert b.loss.shape == (1, 2)  # the start and one step
-    t = dfslam.join_traces(a, b)
-    assert t.starts == ("Adam, a", "Levenberg-Marquardt, a")
-    assert t.loss.shape == (2, 4) and np.isnan(t.loss[1, 2:]).all()
-    np.testing.assert_array_equal(t.trans_cm[1, :2], b.trans_cm[0])
-    fig = dfslam.draw_tracking(t, "t", {"Adam: 3": 3, "LM: 1": 1})
-    lines = fig.axes[1].get_lines()
-    drawn = [line for line in lines if line.get_label() in t.starts]
-    np.testing.assert_array_equal(drawn[0].get_ydata(), t.trans_cm[0])
-    np.testing.assert_array_equal(drawn[1].get_ydata(), t.trans_cm[1])
-    assert drawn[1].get_linestyle() == "--"
-    budgets = [line for line in lines if line.get_label().startswith(("Adam:", "LM:"))]
-    assert [line.get_xdata()[0] for line in budgets] == [3, 1]
-
-
-def test_the_rotation_error_is_the_angle_of_the_relative_rotation():
-    rng = np.random.default_rng(4)
-    for _ in range(5):
-        a, b = Rotation.random(2, random_state=rng).as_matrix()
-        T = np.eye(4)
-        gt = np.eye(4)
-        T[:3, :3] = a
-        gt[:3, :3] = b
-        gt[:3, 3] = [0.03, 0, -0.04]
-        trans_cm, rot_deg = dfslam.pose_error(T, gt)
-        assert trans_cm == pytest.approx(5.0)
-        angle = np.degrees(Rotation.from_matrix(a.T @ b).magnitude())
-        assert rot_deg == pytest.approx(angle, abs=1e-6)
-
-
-def test_the_window_figure_reads_the_runs_mapped_frames(tiny_model, spy):
-    scene, cfg, _ = tiny_model
-    ids = list(range(0, 20, 2))  # frame numbers differ from positions
-    est = scene.poses[ids]
-    map_loss = np.full(len(ids), np.nan)
-    map_loss[[0, 2, 4, 7]] = 0.1
-    calls = spy("window_choice")
-    spy("draw_window", lambda *args: "drawn")
-    assert dfslam.figure_of_window(cfg, scene, ids, est, {"map_loss": map_loss}) == "drawn"
-    assert calls[0]["frames"] == [0, 4, 8, 14]
-    for kf, n in zip(calls[0]["keyframes"], (0, 2, 4, 7)):
-        assert np.allclose(kf.c2w.numpy(), est[n], atol=1e-6)
-
-
-def window_choice_of(chosen):
-    """A WindowChoice of five keyframes (frames 0-16) and frame 20; `chosen` indexes keyframes."""
-    rng = np.random.default_rng(0)
-    forward = rng.normal(size=(6, 3))
-    return dfslam.WindowChoice(
-        frames=np.array([0, 4, 8, 12, 16, 20]),
-        overlap=np.array([0.1, 0.5, 0.2, 0.6, 0.3]),
-        window=chosen,
-        centres=rng.normal(size=(6, 3)),
-        forward=forward / np.linalg.norm(forward, axis=1, keepdims=True),
-    )
-
-
-def test_the_window_figure_marks_the_keyframes_select_window_returns():
-    from matplotlib.colors import to_rgba
-    w = window_choice_of([1, 3, 4])  # indices into the keyframes, not frame numbers
-    bars = dfslam.draw_window(w, 2, 5).axes[0]
-    faces = [to_rgba(patch.get_facecolor()) for patch in bars.patches[:5]]
-    orange = to_rgba("tab:orange")
-    assert [face == orange for face in faces] == [False, True, False, True, True]
-
-
-def test_each_window_arrow_points_along_its_cameras_optical_axis(tiny_model):
-    scene, cfg, _ = tiny_model
-    keyframes = []
-    for i in (0, 8, 16):
-        colour, depth, T = tiny_frame(scene, i)
-        keyframes.append(dfslam.make_keyframe(colour, depth, T, scene.depth_scale))
-    w = dfslam.window_choice(cfg, scene.K, keyframes, [0, 8, 16],
-                             torch.Generator().manual_seed(0))
-    R = scene.poses[[0, 8, 16], :3, :3]
-    assert np.allclose(w.forward, R[:, :, 2], atol=1e-6)  # a column of R: the camera's z
-    assert not np.allclose(R[:, :, 2], R[:, 2, :], atol=0.1)  # which its row is not
-
-    top = dfslam.draw_window(w, 2, 5).axes[1]
-    drawn = []
-    for quiver in top.collections:
-        if hasattr(quiver, "U"):
-            drawn += [[*xy, u, v] for xy, u, v in zip(quiver.get_offsets(), quiver.U, quiver.V)]
-    expected = np.concatenate([w.centres[:, :2], w.forward[:, :2]], 1)
-    assert np.allclose(sorted(map(list, expected)), sorted(drawn), atol=1e-6)
-
-
-def test_the_glance_figures_aligned_curve_is_each_frames_error_after_the_ates_alignment():
-    scene = dfslam.load_scene(TINY)
-    ids = list(range(20))
-    gt = scene.poses[ids]
-    turn = Rotation.from_euler("z", 20, degrees=True).as_matrix()
-    est = gt.copy()
-    est[:, :3, 3] = gt[:, :3, 3] @ turn.T + [0.5, 0, 0]  # a rigid motion away
-    est[:, :3, 3] += np.random.default_rng(0).normal(0, 0.01, (20, 3))  # and 1 cm of noise
-    steps = {
-        "frame": np.arange(20.0),
-        "dist_cm": np.zeros(20),
-        "track_loss": np.ones(20),
-        "map_loss": np.ones(20),
-    }
-    fig = dfslam.figure_of_glance(scene, ids, est, steps)
-    aligned = fig.axes[0].lines[1]
-    expected = dfslam.aligned_errors(est[:, :3, 3], gt[:, :3, 3])
-    assert np.allclose(aligned.get_ydata(), expected)
-    ate = dfslam.ate(est[:, :3, 3], gt[:, :3, 3])["ate_rmse_cm"]
-    assert 0.5 < ate < 3
-    assert f"ATE RMSE {ate:.2f} cm" in aligned.get_label()
-
-
-def test_the_model_size_figures_dense_grid_has_the_geometrys_finest_cells(spy):
-    scene = dfslam.load_scene(TINY)
-    cfg = dfslam.as_config(scene.config)
-    calls = spy("model_sizes", lambda cfg, cell: (np.ones(2), np.ones(2), np.ones(2)))
-    spy("draw_model_sizes", lambda *args: "drawn")
-    dfslam.figure_of_model_size(cfg, scene.bound)
-    finest = dfslam.SceneModel(cfg, scene.bound).geo
-    reso = finest.basis[-1].shape[-1]
-    cell = finest.periods[-1].item() / (reso - 1)  # a tile spans reso - 1 cells (end nodes)
-    assert calls[0]["cell"] == pytest.approx(cell, rel=1.5 / reso)
-
-
-def test_upright_surface_counts_only_where_its_neighbouring_pixels_have_depth():
-    depth = torch.full((48, 64), 2.0)
-    depth[10, 20] = 0  # one hole: it, the pixel left of it and the one above it drop out
-    level = torch.tensor([
-        [1.0, 0, 0, 0],
-        [0, 0, 1, 0],
-        [0, -1, 0, 1.5],
-        [0, 0, 0, 1],
-    ])
-    assert len(dfslam.upright_heights(depth, level, K_SMALL, 2)) == 47 * 63 - 3
-
-
-def test_the_slice_height_leaves_out_the_floors_clutter_below_the_height_quantile():
-    rng = np.random.default_rng(1)
-    walls = rng.uniform(0, 2.4, 5000)
-    clutter = rng.uniform(0.0, 0.02, 700)  # more in one bin than anything else, at the floor
-    objects = rng.uniform(1.0, 1.04, 300)
-    assert dfslam.slice_height(np.concatenate([walls, clutter, objects])) == pytest.approx(
-        1.02, abs=0.04)
-
-
-def test_the_cameras_up_is_the_mean_of_a_column_of_r_not_a_row():
-    T = np.eye(4)
-    T[:3, :3] = [[0, 0, 1], [1, 0, 0], [0, 1, 0]]  # camera y along world z; R's row 1 is x
-    assert dfslam.up_axis(np.stack([T, T])) == 2
-
-
-def test_the_ground_truths_section_is_drawn_on_the_slices_own_two_axes(tiny_model):
-    scene, cfg, model = tiny_model
-    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
-    g = dfslam.factor_slice(model, 1, 0.2, (verts, faces), pixels=30)  # a slice y = 0.2 m
-    assert g.axes == (0, 2)
-    expected = dfslam.mesh_section(verts, faces, 1, 0.2)[..., [0, 2]]
-    assert len(expected) > 50 and np.allclose(g.section, expected)
-    fig = dfslam.draw_factor_slice(g)
-    segments = [c.get_segments() for ax in fig.axes for c in ax.collections
-                if c.get_label() == "ground-truth mesh"]
-    assert len(segments) == 1 and np.allclose(np.array(segments[0]), expected)
-
-
-def text_past_the_edges(fig):
-    """What of fig, once drawn, reaches past its edges (by more than a pixel): each axes with
-    its title, labels and tick labels, and each figure legend and the title."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    renderer = canvas.get_renderer()
-    edge = fig.bbox
-    parts = [(f"axes {k}", ax.get_tightbbox(renderer)) for k, ax in enumerate(fig.axes)]
-    parts += [("legend", legend.get_window_extent(renderer)) for legend in fig.legends]
-    if fig._suptitle is not None:
-        parts.append(("title", fig._suptitle.get_window_extent(renderer)))
-    past = []
-    for name, box in parts:
-        if box.x0 < edge.x0 - 1 or box.y0 < edge.y0 - 1 or box.x1 > edge.x1 + 1 or \
-                box.y1 > edge.y1 + 1:
-            past.append((name, box.bounds, edge.bounds))
-    return past
-
-
-def test_every_figure_lays_itself_out_with_no_label_past_its_edges(tiny_model):
-    """Each figure, drawn from numbers like a real run's (fr1/rpy's tracking losses of 0.7-1.5,
-    whose log ticks read 7 x 10^-1; a long title), keeps every label and tick label inside."""
-    scene, cfg, model = tiny_model
-    rng = np.random.default_rng(0)
-    H, W = 60, 80
-    colour = rng.random((H, W, 3))
-    depth = rng.uniform(0.5, 3.0, (H, W))
-    figures = {"view": dfslam.draw_view(colour, colour, depth, depth + 0.01, 0.06, frame=36)}
-
-    steps = np.arange(19)
-    loss = np.stack([1.5 * 0.7 ** (steps / 18), 1.4 - 0.7 * steps / 18, *[np.nan * steps] * 2])
-    loss[2:, :5] = [1.2, 0.9, 0.75, 0.72, 0.71]
-    error = np.abs(rng.normal(3, 2, loss.shape)) * np.isfinite(loss)
-    t = dfslam.TrackTrace(
-        starts=("Adam, from constant velocity, Eq. (12)", "Adam, from the previous pose",
-                "Levenberg-Marquardt, from constant velocity, Eq. (12)",
-                "Levenberg-Marquardt, from the previous pose"),
-        loss=loss, trans_cm=10 * error, rot_deg=error, kept=np.array([18, 18, 4, 4]),
-        poses=np.tile(np.eye(4), (*loss.shape, 1, 1)))
-    title = "Tracking (Eq. 11-12): frame 361 again on the final map"
-    figures["tracking"] = dfslam.draw_tracking(t, title, {"Adam: the budget's 14 steps": 14,
-                                                         "Levenberg-Marquardt: 3 steps": 3})
-
-    values = [np.linspace(0, 1, 40)] * 6
-    bands = [np.ones(40, bool)] * 3
-    figures["ray"] = dfslam.draw_ray(dfslam.RayProfile(*values, *bands, 0.5, 0.5, 0.06, 0.4),
-                                     "One ray of frame 361 through Eq. (2)-(4)")
-    figures["window"] = dfslam.draw_window(window_choice_of([1, 3, 4]), 2, 10)
-    n = 723
-    run_steps = {"frame": np.arange(n, dtype=float), "dist_cm": rng.random(n) * 10,
-                 "track_loss": rng.uniform(0.5, 1.5, n), "map_loss": rng.uniform(0.01, 0.1, n)}
-    figures["glance"] = dfslam.draw_glance(run_steps, rng.random(n) * 10)
-    figures["model_size"] = dfslam.figure_of_model_size(cfg, scene.bound)
-    verts, faces, _ = dfslam.read_ply(os.path.join(TINY, "mesh_gt.ply"))
-    g = dfslam.factor_slice(model, 2, 0.5, (verts, faces), pixels=30)
-    figures["factor_grids"] = dfslam.draw_factor_slice(g)
-    path = rng.normal(0, 1, (50, 3)).cumsum(0)
-    figures["trajectory"] = dfslam.draw_trajectory(path, path + 0.01, 2)
-
-    for name, fig in figures.items():
-        assert fig.get_layout_engine() is not None, name  # it lays itself out
-        assert text_past_the_edges(fig) == [], name
-
-
-def test_a_figure_drawn_twice_is_the_same_png(tmp_path):
-    values = [np.linspace(0, 1, 5)] * 6  # z, surface, sdf, alpha, trans, weights
-    bands = [np.ones(5, bool)] * 3
-    r = dfslam.RayProfile(*values, *bands, 0.5, 0.5, 0.06, 0.4)
-    for name in ("a", "b"):
-        dfslam.save_figure(dfslam.draw_ray(r, "a ray"), str(tmp_path / f"{name}.png"), 50)
-    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
-    assert b"tIME" not in (tmp_path / "a.png").read_bytes()  # no timestamp chunk
-
-
-def test_slow_end_to_end_tiny_tracks_under_1cm_and_writes_its_outputs(tiny_run):
-    scene, metrics, out = tiny_run
-    assert metrics["n_frames"] == 40
-    assert metrics["ate_rmse_cm"] < 1.0
-    lines = open(os.path.join(out, "traj_est.txt")).read().splitlines()
-    assert len(lines) == 40
-    assert all(len(line.split()) == 8 for line in lines)
-    first = np.array(lines[0].split(), dtype=float)
-    assert np.allclose(first[1:4], scene.poses[0][:3, 3], atol=1e-6)  # frame 0 is the GT origin
-    assert len(open(os.path.join(out, "traj_gt.txt")).read().splitlines()) == 40
-    for name in ("mesh.ply", "trajectory.png", "map.pt", "view_000000.png", "config.json"):
-        assert os.path.getsize(os.path.join(out, name)) > 0
-    figures = sorted(os.listdir(os.path.join(out, "figures")))
-    assert figures == [f"{name}.png" for name in FIGURES]
-    steps = dfslam.read_steps(os.path.join(out, "steps.txt"))
-    mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
-    assert list(mapped) == list(range(0, 40, 4)) + [39]  # every 4th frame and the last
-    tracked = np.loadtxt(os.path.join(out, "traj_tracked.txt"))[:, 1:4]
-    gap = 100 * np.linalg.norm(tracked - scene.poses[:, :3, 3], axis=1)
-    assert np.allclose(steps["dist_cm"], gap, atol=1e-4)  # the printed |t - t_gt|
-    as_tracked = dfslam.ate(tracked, scene.poses[:, :3, 3])
-    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(as_tracked["ate_rmse_cm"], abs=1e-5)
-    assert metrics["depth_l1_cm"] < 2
-    assert metrics["psnr_db"] > 25
-
-
-def test_slow_end_to_end_tiny_reconstruction_and_its_evaluation(tiny_run):
-    """data/evaluate.py added the mesh metrics to the run's metrics.json; they are those of the
-    run's mesh.ply against mesh_gt.ply culled at the ground-truth poses."""
-    scene, metrics, out = tiny_run
-    assert metrics["acc_cm"] < 2
-    assert metrics["comp_cm"] < 2
-    assert metrics["comp_ratio_pct"] > 95
-    evaluate = data_script("evaluate")
-    v, f, c = evaluate.read_ply(os.path.join(out, "mesh.ply"))
-    assert len(f) > 1000
-    assert c is not None
-    again = evaluate.evaluate(out)
-    assert again == {k: metrics[k] for k in ("acc_cm", "comp_cm", "comp_ratio_pct")}
-
-    model, cfg, poses = dfslam.load_map(os.path.join(out, "map.pt"))
-    assert cfg == dfslam.as_config(json.load(open(os.path.join(out, "config.json"))))
-    assert poses.shape == (40, 4, 4)
-    est = np.loadtxt(os.path.join(out, "traj_est.txt"))[:, 1:4]
-    assert np.allclose(poses[:, :3, 3], est, atol=1e-6)
-    x = torch.tensor(scene.poses[10][:3, 3], dtype=torch.float32)[None]
-    with torch.no_grad():
-        assert model.sdf(x).item() > 0  # a camera centre is in free space
-
-
-def test_slow_tracking_recovers_a_perturbed_pose(tiny_run):
-    scene, _, out = tiny_run
-    model, cfg, _ = dfslam.load_map(os.path.join(out, "map.pt"))
-    colour, depth, gt = tiny_frame(scene, 20)
-    xi = torch.tensor([0.015, -0.01, 0.01, 0.02, -0.025, 0.015])  # 2.06 cm, 2.07 degrees
-    start = gt @ dfslam.se3_exp(xi)
-    assert (start - gt)[:3, 3].norm() >= 0.02
-    cfg = dataclasses.replace(cfg, track_iters=120)
-    g = torch.Generator().manual_seed(0)
-    T, loss = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
-    assert isinstance(loss, float)
-    assert (T - gt)[:3, 3].norm() < 3e-3
-    cos = ((T[:3, :3].T @ gt[:3, :3]).trace().item() - 1) / 2
-    assert math.degrees(math.acos(min(1.0, cos))) < 0.3
 
 
 # ---- Running a scene, and the command line ---------------------------------------------------
@@ -3213,38 +2405,52 @@ def test_slow_command_line_is_deterministic_and_writes_outputs(tmp_path, capsys)
     b = (tmp_path / "b" / "traj_est.txt").read_bytes()
     assert a == b
     assert len(a.splitlines()) == 5
-    for name in FIGURES:  # the same run draws the same figures, byte for byte
-        a = (tmp_path / "a" / "figures" / f"{name}.png").read_bytes()
-        assert a == (tmp_path / "b" / "figures" / f"{name}.png").read_bytes()
     printed = capsys.readouterr().out.splitlines()
     assert sum(line.startswith("frame ") for line in printed) == 10  # a line a frame, twice
     assert max(len(line) for line in printed if line.startswith("frame ")) <= 100
-    assert "reconstruction: the mesh at 0.02 m, 2 views re-rendered" in printed  # frames 0, 4
+    assert any("ATE RMSE" in line and "as tracked" in line for line in printed)
     metrics = json.load(open(tmp_path / "a" / "metrics.json"))
     keys = ("ate_rmse_cm", "ate_max_cm", "track_ms_per_iter", "map_ms_per_iter", "fps",
-            "n_params", "depth_l1_cm", "psnr_db", "wall_s", "scene")
+            "n_params", "wall_s", "scene")
     assert all(key in metrics for key in keys)
-    assert "acc_cm" not in metrics  # ground-truth mesh metrics: data/evaluate.py's
+    assert "psnr_db" not in metrics  # the reconstruction's: data/evaluate.py's
     cfg = json.load(open(tmp_path / "a" / "config.json"))
     assert cfg["map_iters_first"] == 20
     assert cfg["track_iters"] == 12  # flag, then scene.json
 
+    # The evaluation of each: the same run draws the same figures, byte for byte.
+    for run in ("a", "b"):
+        assert evaluate.main([str(tmp_path / run)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert f"{tmp_path / 'a'}: the mesh at 0.02 m, 2 views re-rendered" in printed  # 0, 4
+    for name in FIGURES:
+        a = (tmp_path / "a" / "figures" / f"{name}.png").read_bytes()
+        assert a == (tmp_path / "b" / "figures" / f"{name}.png").read_bytes()
+    metrics = json.load(open(tmp_path / "a" / "metrics.json"))
+    assert all(key in metrics for key in keys + ("depth_l1_cm", "psnr_db", "acc_cm"))
 
-def test_slow_the_trajectory_metrics_survive_a_failed_reconstruction(tmp_path, monkeypatch):
+
+def test_slow_what_a_run_wrote_survives_a_failed_evaluation(tmp_path, monkeypatch):
+    """The run's metrics.json and map.pt are written when the loop ends; the evaluation adds
+    its numbers as each is known, so a crash in the figures keeps the views' scores."""
     def fail(*args):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(dfslam, "reconstruct", fail)
     args = ["--scene", TINY, "--frames", "3", "--map-iters-first", "10", "--device", "cpu"]
-    with pytest.raises(RuntimeError, match="disk full"):
-        dfslam.main(args + ["--out", str(tmp_path)])
+    assert dfslam.main(args + ["--out", str(tmp_path)]) == 0
     metrics = json.load(open(tmp_path / "metrics.json"))
     assert metrics["n_frames"] == 3
     assert "ate_rmse_cm" in metrics
-    assert "psnr_db" not in metrics  # the reconstruction's, never reached
     model, cfg, poses = dfslam.load_map(str(tmp_path / "map.pt"))  # the map is kept too
     assert cfg.frames == 3 and cfg.map_iters_first == 10
     assert poses.shape == (3, 4, 4)
+
+    monkeypatch.setattr(figures, "write_all", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        evaluate.main([str(tmp_path)])
+    kept = json.load(open(tmp_path / "metrics.json"))
+    assert {**metrics, **kept} == kept  # the run's numbers, unchanged
+    assert "psnr_db" in kept and "acc_cm" in kept  # and those known before the crash
 
 
 @pytest.mark.parametrize("args,message", [
@@ -3425,7 +2631,7 @@ def test_every_cell_is_short_enough_to_see_whole_and_sections_open_with_markdown
         assert len(text.splitlines()) <= 80, (kind, first)
     headings = [text for kind, text in cells if kind == "markdown" and text.startswith("#")]
     assert len(headings) >= 20
-    for section in ("Sec. 3.1", "Sec. 3.2", "Sec. 3.3", "Figures", "The command line"):
+    for section in ("Sec. 3.1", "Sec. 3.2", "Sec. 3.3", "Data", "The command line"):
         assert any(section in text.splitlines()[0] for text in headings), section
 
 
@@ -3466,7 +2672,8 @@ def readme_python(heading):
 def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippet(tmp_path):
     """jupytext opens dfslam.py as a notebook of its # %% cells; a real IPython kernel runs
     them all (the last one must not parse the kernel's command line), then the README's
-    notebook snippet, then a figure of its run, each shown inline."""
+    notebook snippet, which draws with data/figures.py, then a figure of its run, each shown
+    inline."""
     jupytext = pytest.importorskip("jupytext")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
@@ -3478,7 +2685,7 @@ def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippe
     n_cells = len(notebook.cells)
     assert [c.cell_type for c in notebook.cells] == [kind for kind, _ in file_cells()]
     notebook.cells.append(nbformat.v4.new_code_cell(readme_python("In a notebook")))
-    glance = 'dfslam.draw_glance(dfslam.read_steps("out/nb/steps.txt"), None)'
+    glance = 'figures.draw_glance(figures.read_steps("out/nb/steps.txt"), None)'
     notebook.cells.append(nbformat.v4.new_code_cell(glance))
     client = nbclient.NotebookClient(notebook, kernel_name="python3", timeout=600,
                                      resources={"metadata": {"path": str(tmp_path)}})
@@ -3606,9 +2813,768 @@ def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
     assert np.abs(traj[1] - traj[3]).max() < 5e-4  # metres
 
 
+def test_map_pt_keeps_the_runs_own_config_so_load_map_rebuilds_a_non_default_run(tmp_path):
+    cfg = dataclasses.replace(small_cfg(), geo_hidden=0, basis_dims=(6, 6, 6),
+                              basis_resos=(16, 24, 32), freq_bands=(2.0, 4.0, 8.0),
+                              coeff_reso=8, shared_grids=True)
+    bound = [[-1.0, 1.0], [-0.5, 0.5], [0.0, 2.0]]
+    torch.manual_seed(0)
+    model = dfslam.SceneModel(cfg, bound)
+    est = np.tile(np.eye(4), (3, 1, 1))
+    dfslam.save_map(str(tmp_path / "map.pt"), model, cfg, est)
+    loaded, cfg2, poses = dfslam.load_map(str(tmp_path / "map.pt"))
+    assert cfg2 == cfg
+    assert np.array_equal(poses, est)
+    x = torch.rand(20, 3) * 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.sdf(x), model.sdf(x))
+
+
+# ---- data/reconstruct.py: mesh, culling, PLY, re-rendered views ------------------------------
+TRIANGLE = np.array([  # a 10 cm triangle at the origin, in z = 0
+    [0, 0, 0],
+    [0.1, 0, 0],
+    [0, 0.1, 0],
+])
+
+
+class Sphere(torch.nn.Module):
+    """An analytic SDF standing in for SceneModel: a sphere, coloured by position."""
+
+    def __init__(self, centre, radius):
+        super().__init__()
+        self.centre = torch.nn.Parameter(torch.tensor(centre))
+        self.radius = radius
+        self.app = torch.nn.Identity()
+        self.color_decoder = torch.nn.Sigmoid()
+
+    def sdf(self, x):
+        return (x - self.centre).norm(dim=-1) - self.radius
+
+
+def test_mesh_of_an_analytic_sphere_is_within_half_a_voxel():
+    voxel = 0.05
+    centre = np.array([0.1, -0.05, 0.2])
+    radius = 0.4
+    bound = np.array([[-0.6, 0.8], [-0.7, 0.6], [-0.5, 0.9]])
+    sphere = Sphere(centre.tolist(), radius)
+    verts, faces, rgb = reconstruct.extract_mesh(sphere, bound, voxel, 4096)
+    on_mesh = evaluate.sample_surface(verts, faces, 50_000, 0)
+    accuracy = np.abs(np.linalg.norm(on_mesh - centre, axis=1) - radius).mean()
+    assert accuracy < voxel / 2
+    d = np.random.default_rng(1).normal(size=(20_000, 3))
+    on_sphere = centre + radius * d / np.linalg.norm(d, axis=1, keepdims=True)
+    assert cKDTree(on_mesh).query(on_sphere)[0].mean() < voxel / 2  # completion
+    a, b, c = (verts[faces[:, k]] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    from_centre = (a + b + c) / 3 - centre
+    outward = (normal * from_centre).sum(1) > -1e-12
+    assert outward.all()  # faces wind so their normals point into free space
+    assert rgb.dtype == np.uint8
+    assert rgb.shape == verts.shape
+
+
+def test_culling_keeps_what_a_camera_saw_and_drops_the_rest():
+    depth = np.full((48, 64), 2.0)  # a wall 2 m in front of the identity camera
+    tri = TRIANGLE
+    verts = np.concatenate([
+        tri + [0, 0, 1.5],  # in view, in front of the wall: kept
+        tri + [0, 0, -1.0],  # behind the camera: dropped
+        tri + [0, 0, 2.5],  # hidden behind the wall by more than tr: dropped
+        tri + [0, 0, 2.03],  # on the wall within tr: kept
+    ])
+    faces = np.arange(12).reshape(4, 3)
+    used, kept = reconstruct.cull_unseen(verts, faces, [(np.eye(4), depth)], K_SMALL, tr=0.06)
+    depths = verts[used][kept][:, 0, 2]
+    assert np.allclose(depths, [1.5, 2.03])
+
+
+def test_culling_reads_the_depth_at_the_projections_nearest_pixel():
+    """A vertex projecting to (2.6, 1.4) reads pixel (3, 1), the nearest: seen there, where
+    pixel (2, 1), the one truncation would read, has no depth."""
+    depth = np.zeros((4, 6))
+    depth[:, 3] = 2.0
+    K = (10.0, 10.0, 0.0, 0.0)
+    vertex = [2.6 * 2.0 / 10, 1.4 * 2.0 / 10, 2.0]
+    verts = np.array([vertex] * 3)
+    used, kept = reconstruct.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
+    assert len(kept) == 1
+    depth[:, 3] = 0
+    depth[:, 2] = 2.0  # now only the truncated pixel has depth: unseen
+    used, kept = reconstruct.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
+    assert len(kept) == 0
+
+
+def test_culling_through_a_turned_camera():
+    """A camera yawed 40 degrees: a triangle it sees is kept, one the unturned camera would see
+    is dropped (R and R^T differ, so the projection must use the right one)."""
+    depth = np.full((48, 64), 9.0)
+    c2w = yawed(40, [0, 0, 0]).double().numpy()
+    tri = TRIANGLE
+    ahead = c2w[:3, :3] @ [0, 0, 2.0]  # 2 m along the turned optical axis
+    mirror = c2w[:3, :3].T @ [0, 0, 2.0]  # where R^T would put it: 80 degrees off, outside
+    verts = np.concatenate([tri + ahead, tri + mirror])
+    faces = np.arange(6).reshape(2, 3)
+    used, kept = reconstruct.cull_unseen(verts, faces, [(c2w, depth)], K_SMALL, tr=0.06)
+    assert np.allclose(verts[used][kept].reshape(-1, 3), tri + ahead)
+
+
+def write_other_ply(path):
+    """Another writer's layout: double positions, float normals, uchar rgba, uint indices."""
+    names = [*"xyz", "nx", "ny", "nz", "red", "green", "blue", "alpha"]
+    types = ["double"] * 3 + ["float"] * 3 + ["uchar"] * 4
+    numpy_types = {"double": "<f8", "float": "<f4", "uchar": "u1"}
+    v = np.zeros(3, [(n, numpy_types[t]) for n, t in zip(names, types)])
+    v["x"] = [0, 1, 0]
+    v["y"] = [0, 0, 2]
+    v["red"] = [10, 20, 30]
+    f = np.zeros(1, [("n", "u1"), ("i", "<u4", 3)])
+    f["n"] = 3
+    f["i"] = [0, 1, 2]
+    props = "".join(f"property {t} {n}\n" for t, n in zip(types, names))
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment other\nelement vertex 3\n"
+              f"{props}element face 1\nproperty list uchar uint vertex_indices\nend_header\n")
+    path.write_bytes(header.encode() + v.tobytes() + f.tobytes())
+
+
+def test_ply_write_read_round_trip_and_other_binary_layouts(tmp_path):
+    read_ply = reconstruct.read_ply
+    rng = np.random.default_rng(0)
+    verts = rng.normal(size=(50, 3)).astype(np.float32)
+    faces = rng.integers(0, 50, size=(80, 3))
+    colours = rng.integers(0, 256, size=(50, 3)).astype(np.uint8)
+    reconstruct.write_ply(tmp_path / "m.ply", verts, faces, colours)
+    v, f, c = read_ply(tmp_path / "m.ply")
+    assert (v == verts).all()
+    assert (f == faces).all()
+    assert (c == colours).all()
+    reconstruct.write_ply(tmp_path / "plain.ply", verts, faces)  # no colours (mesh_gt.ply)
+    v, f, c = read_ply(tmp_path / "plain.ply")
+    assert (v == verts).all()
+    assert (f == faces).all()
+    assert c is None
+
+    write_other_ply(tmp_path / "o.ply")
+    v, f, c = read_ply(tmp_path / "o.ply")
+    assert np.allclose(v, [
+        [0, 0, 0],
+        [1, 0, 0],
+        [0, 2, 0],
+    ])
+    assert f.tolist() == [[0, 1, 2]]
+    assert c[:, 0].tolist() == [10, 20, 30]
+
+    (tmp_path / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    with pytest.raises(dfslam.InputError, match="not a binary little-endian PLY"):
+        read_ply(tmp_path / "a.ply")
+
+
+def test_a_face_is_culled_only_when_no_vertex_of_its_was_seen():
+    depth = np.full((48, 64), 2.0)
+    seen = np.array([0.0, 0.0, 1.5])  # in front of the identity camera
+    behind = np.array([0.0, 0.0, -1.0])  # behind it
+    verts = np.stack([
+        seen, behind + [0.1, 0, 0], behind + [0, 0.1, 0],  # one vertex seen: kept whole
+        behind, behind + [0.2, 0, 0], behind + [0, 0.2, 0],  # none: dropped
+    ])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    used, kept = reconstruct.cull_unseen(verts, faces, [(np.eye(4), depth)], K_SMALL, tr=0.06)
+    assert used.tolist() == [0, 1, 2]
+    assert kept.tolist() == [[0, 1, 2]]
+
+
+class Grey(torch.nn.Module):
+    """The colour decoder's stand-in: 0.5 for every vertex, 127.5 on 8 bits."""
+
+    def forward(self, f):
+        return torch.full_like(f, 0.5)
+
+
+def test_mesh_vertex_colours_are_rounded_to_8_bits_not_truncated():
+    sphere = Sphere([0.0, 0.0, 0.0], 0.3)
+    sphere.color_decoder = Grey()
+    bound = np.array([[-0.5, 0.5]] * 3)
+    _, _, rgb = reconstruct.extract_mesh(sphere, bound, 0.1, 4096)
+    assert len(rgb) and (rgb == 128).all()
+
+
+def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
+        tmp_path, spy):
+    """rerender_views, its rendering faked: colour off by 0.1 everywhere (MSE 0.01 -> 20 dB),
+    depth off by 2 cm; pixels without depth count in neither."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "eval_every": 1, "n_pictures": 1})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+
+    def off(model, cfg, K, c2w, depth, gen):
+        measured = (depth > 0)[..., None]
+        colour = torch.where(measured, 0.5, 1.0).expand(*depth.shape, 3)  # 0.6 off: no depth
+        return colour, torch.where(depth > 0, depth + 0.02, 5.0)  # 5 m where nothing measured
+
+    read_frame = dfslam.read_frame
+
+    def grey(scene, i):
+        colour, depth = read_frame(scene, i)
+        depth[:10] = 0  # no depth: left out
+        return torch.full_like(colour, 0.4), depth
+    rendered = spy("render_image", off, module=reconstruct)
+    spy("read_frame", grey)
+    ids = [0, 1]
+    est = scene.poses[ids]
+    model = torch.nn.Linear(1, 1)  # only its device is read
+    metrics, pictures = reconstruct.rerender_views(model, cfg, scene, ids, est, shown={1})
+    assert metrics["psnr_db"] == pytest.approx(20.0, abs=1e-4)
+    assert metrics["depth_l1_cm"] == pytest.approx(2.0, abs=1e-4)
+    assert list(pictures) == [1]  # the images of the view shown: input, rendering
+    assert np.allclose(pictures[1][0], 0.4) and np.allclose(pictures[1][1][10:], 0.5)
+
+    # Every eval_every-th view from the first on, each at its own estimated pose.
+    rendered.clear()
+    ids = [0, 2, 4, 6, 8]
+    every_2nd = dataclasses.replace(cfg, eval_every=2)
+    reconstruct.rerender_views(model, every_2nd, scene, ids, scene.poses[ids])
+    poses = [c["c2w"].double().numpy() for c in rendered]
+    np.testing.assert_allclose(poses, scene.poses[[0, 4, 8]], atol=1e-6)
+
+
+# ---- data/figures.py: each equation at work, a view, the trajectory --------------------------
+def test_the_trajectory_picture_looks_down_the_cameras_up_axis():
+    """A camera turning in place (fr1/rpy) moves more in height than along one floor axis: the
+    top view still shows the floor's two axes, the ones other than the cameras' up."""
+    t = np.linspace(0, 2 * np.pi, 30)
+    gt = np.stack([0.02 * np.cos(t), 0.2 * np.sin(t), 1.5 + 0.1 * np.sin(3 * t)], 1)  # z is up
+    upright = np.tile(np.eye(4), (30, 1, 1))
+    upright[:, :3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # looks along +y, image down is -z
+    upright[:, :3, 3] = gt
+    up = figures.up_axis(upright)
+    assert up == 2
+    fig = figures.draw_trajectory(gt + 0.01, gt, up)
+    ax = fig.axes[0]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "y [m]")
+    np.testing.assert_allclose(ax.lines[0].get_xydata(), gt[:, :2])
+
+
+def test_a_view_figure_shows_input_rendering_and_their_errors():
+    H, W = 6, 8
+    colour = np.full((H, W, 3), 0.5)
+    rgb = colour.copy()
+    rgb[0, 0] = 0.0  # one pixel off by 0.5
+    depth = np.full((H, W), 2.0)
+    depth[5, 7] = 0  # no depth: blank in the depth panels
+    d_hat = depth + 0.03
+    fig = figures.draw_view(colour, rgb, depth, d_hat, 0.06, frame=4)
+    panels = [ax for ax in fig.axes if ax.images and ax.get_title()]
+    shown = {ax.get_title(): ax.images[0] for ax in panels}
+    assert len(shown) == 6
+    error = shown["|colour error| (mean of R, G, B)"].get_array()
+    assert error[0, 0] == pytest.approx(0.5) and error[1, 1] == 0
+    depth_error = shown["|depth error| [cm]"]
+    assert np.ma.getdata(depth_error.get_array())[0, 0] == pytest.approx(3.0)
+    assert np.isnan(np.ma.getdata(depth_error.get_array())[5, 7])
+    assert depth_error.get_clim() == (0, pytest.approx(12.0))  # 2 tr in cm
+    assert len(fig.axes) == 6 + 4  # four colour bars: errors and depths
+
+
+def test_the_ray_figure_is_eq_2_to_4_of_the_samples_training_draws(tiny_model):
+    """ray_profile's samples are those render_pixels draws with the same generator; its
+    weights are sdf_to_weights of its s, alpha * transmittance, and sum as Eq. (3) says
+    (1 - prod (1 - alpha), up to the 1e-10 guard); its bands are sample_masks'."""
+    scene, cfg, model = tiny_model
+    colour, depth, T = tiny_frame(scene, 0)
+    u, v = figures.central_pixel(depth)
+    assert depth[v, u] > 0
+    g = torch.Generator().manual_seed(3)
+    r = figures.ray_profile(model, cfg, scene.K, depth, T, (u, v), g)
+    uv = torch.tensor([[u, v]], dtype=torch.float32)
+    rays_o, rays_d = dfslam.pixel_rays(uv, scene.K, T[None])
+    with torch.no_grad():
+        _, d_hat, sdf, z = dfslam.render_pixels(model, cfg, rays_o, rays_d, depth[v, u][None],
+                                                torch.Generator().manual_seed(3))
+    assert np.array_equal(r.z, z[0].numpy())
+    assert np.array_equal(r.sdf, sdf[0].numpy())
+    weights = dfslam.sdf_to_weights(torch.tensor(r.sdf)[None], cfg.beta)[0].numpy()
+    assert np.array_equal(r.weights, weights)
+    assert np.allclose(r.weights, r.alpha * r.trans)
+    assert r.trans[0] == 1
+    assert r.weights.sum() == pytest.approx(1 - np.prod(1 - r.alpha), abs=1e-6)  # Eq. (3)
+    assert r.depth == pytest.approx((r.weights * r.z).sum(), rel=1e-6)  # Eq. (4)
+    assert r.depth == pytest.approx(d_hat.item(), rel=1e-6)
+    nodes = dfslam.z_nodes(depth[v, u][None], n_strat=cfg.n_strat, n_surf=cfg.n_surf,
+                           far=cfg.strat_far, halfwidth=cfg.surf_halfwidth, tr=cfg.tr)[0]
+    surface_nodes = nodes.sort().values.numpy()[r.surface]  # the samples jittered from them
+    assert np.allclose(surface_nodes, nodes[cfg.n_strat:].numpy())
+    bands = dfslam.sample_masks(z, depth[v, u][None], tr=cfg.tr, centre_band=cfg.centre_band)
+    for mine, theirs in zip((r.free, r.centre, r.tail), bands):
+        assert np.array_equal(mine, theirs[0].numpy())
+
+
+def displaced_frame_2(tiny_model):
+    """Frame 2 of data/tiny with its true pose, and a start 1.5 cm from it; the Config with the
+    authors' Adam as the tracker."""
+    scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
+    colour, depth, gt = tiny_frame(scene, 2)
+    start = gt.clone()
+    start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
+    return cfg, colour, depth, gt, start
+
+
+def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tracks(tiny_model):
+    scene, _, model = tiny_model
+    cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
+    starts = {"a guess": start, "the truth": gt}
+    trace = figures.tracking_trace(model, cfg, scene.K, (colour, depth), starts, gt.numpy(),
+                                  iters=6, seed=5)
+    assert trace.loss.shape == trace.trans_cm.shape == (2, 6)
+    assert (trace.kept == trace.loss.argmin(1)).all()
+    for k, T_init in enumerate(starts.values()):
+        T, loss = dfslam.track(model, cfg, scene.K, colour, depth, T_init,
+                               torch.Generator().manual_seed(5), iters=6)
+        kept = trace.kept[k]
+        assert loss == pytest.approx(trace.loss[k, kept])
+        best = dfslam.orthonormalize(torch.tensor(trace.poses[k, kept]).float())
+        torch.testing.assert_close(T, best)
+    offset_cm = 100 * math.sqrt(0.01 ** 2 + 0.01 ** 2 + 0.005 ** 2)
+    assert trace.trans_cm[0, 0] == pytest.approx(offset_cm, rel=1e-4)
+    assert trace.rot_deg[1, 0] == pytest.approx(0, abs=0.05)  # from the truth: arccos(~1)
+
+
+def test_the_window_figure_shows_the_window_map_keyframe_chooses(tiny_model, spy):
+    scene, cfg, model = tiny_model
+    keyframes = []
+    for i in (0, 4, 8, 12, 16):
+        colour, depth, T = tiny_frame(scene, i)
+        keyframes.append(dfslam.make_keyframe(colour, depth, T, scene.depth_scale))
+    cfg = dataclasses.replace(cfg, map_window=4)
+    w = figures.window_choice(cfg, scene.K, keyframes, [0, 4, 8, 12, 16],
+                             torch.Generator().manual_seed(1))
+    assert w.window == dfslam.select_window(torch.tensor(w.overlap), 4)
+    assert len(w.window) == 3 and w.window[-1] == 3  # 2 co-visible + the last keyframe
+
+    def keep(model, cfg, K, frames, gen, *, iters, n_fixed):
+        return torch.stack([f.c2w for f in frames]), 0.0
+    calls = spy("map_window", keep)
+    dfslam.map_keyframe(model, cfg, scene.K, keyframes[:-1], keyframes[-1],
+                        torch.Generator().manual_seed(1))
+    chosen = calls[0]["frames"][:-1]
+    assert [[kf is f for kf in keyframes].index(True) for f in chosen] == w.window
+    assert np.allclose(w.centres[-1], keyframes[-1].c2w[:3, 3].numpy())
+
+
+def test_the_slice_height_finds_the_objects_and_the_mesh_section_lies_on_the_mesh():
+    rng = np.random.default_rng(0)
+    walls = rng.uniform(0, 2.4, 5000)  # upright surface at every height
+    objects = rng.uniform(0.42, 0.46, 400)  # and some more at 0.42-0.46 m
+    assert figures.slice_height(np.concatenate([walls, objects])) == pytest.approx(0.44, abs=0.03)
+
+    verts, faces, _ = reconstruct.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    segments = figures.mesh_section(verts, faces, 2, 0.3)  # (M, 2, 3)
+    assert len(segments) > 100
+    assert np.allclose(segments[..., 2], 0.3)
+    ends = segments.reshape(-1, 3)
+    nearest = cKDTree(verts).query(ends)[0]
+    assert nearest.max() < 0.03  # on the mesh's edges: within an edge of a vertex (2 cm voxels)
+
+
+def test_upright_heights_keep_walls_and_drop_floors():
+    """A camera 1.5 m up in a z-up world, 2 m from a wall ahead of it, then 2 m above a floor."""
+    depth = torch.full((48, 64), 2.0)
+    level = torch.tensor([  # columns: camera x right, y down (-z), z forward (+y)
+        [1.0, 0, 0, 0],
+        [0, 0, 1, 0],
+        [0, -1, 0, 1.5],
+        [0, 0, 0, 1],
+    ])
+    down = torch.tensor([  # looking straight down: camera z along -z
+        [1.0, 0, 0, 0],
+        [0, -1, 0, 0],
+        [0, 0, -1, 2.0],
+        [0, 0, 0, 1],
+    ])
+    assert figures.up_axis(level[None].numpy()) == 2
+    wall = figures.upright_heights(depth, level, K_SMALL, 2)
+    floor = figures.upright_heights(depth, down, K_SMALL, 2)
+    assert len(wall) == 47 * 63  # every pixel but the last row and column
+    assert len(floor) == 0
+    half = 2.0 * 24 / 50  # the wall's half-height in view
+    assert wall.min() > 1.5 - half - 1e-4
+    assert wall.max() < 1.5 + half
+
+
+def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
+    scene, cfg, model = tiny_model
+    verts, faces, _ = reconstruct.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    g = figures.factor_slice(model, 2, 0.45, (verts, faces), pixels=40)
+    assert g.axes == (0, 1)
+    n_b, n_a = g.sdf.shape
+    assert n_a == 40 and n_b == round(40 * 2.8 / 3.4)
+    assert np.allclose(g.feature, g.basis_fine * g.coeff)
+    assert g.channels == (3, 17)  # the last channel of level 0 and of level 5
+    half = 3.4 / 80  # half a pixel
+    x = torch.tensor([[g.extent[0] + half, g.extent[2] + half, 0.45]])
+    with torch.no_grad():
+        assert g.sdf[0, 0] == pytest.approx(model.sdf(x).item(), abs=1e-5)
+        b = model.geo.basis_features(x)[0]
+        assert g.basis_coarse[0, 0] == pytest.approx(b[3].item(), abs=1e-5)
+    periods = model.geo.periods.tolist()
+    assert g.periods == pytest.approx((periods[0], periods[-1]))
+    assert g.section.shape[1:] == (2, 2)
+
+
+def test_the_model_size_curve_is_scene_models_count_and_a_dense_grids_grows_cubically():
+    cfg = small_cfg()
+    sides, ours, dense = figures.model_sizes(cfg, 0.05, sides=(1, 4, 16))
+    for side, n in zip(sides, ours):
+        assert n == n_params(dfslam.SceneModel(cfg, [[0, side]] * 3))
+    assert len(set(ours)) == 1  # Fig. 7: the same at every size
+    assert dense == pytest.approx([18 * 20 ** 3, 18 * 80 ** 3, 18 * 320 ** 3])  # 5 cm cells
+
+
+def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
+    path = tmp_path / "steps.txt"
+    steps = [dfslam.Step(torch.eye(4), None, 0.25, 0.0, 1.5),
+             dfslam.Step(torch.eye(4), 0.125, None, 0.02, 0.0)]
+    with open(path, "w") as f:
+        f.write(dfslam.STEPS_HEADER)
+        for n, step in enumerate(steps):
+            f.write(dfslam.step_line(n, step, 0.5 * n) + "\n")
+    columns = figures.read_steps(str(path))
+    assert list(columns["frame"]) == [0, 1]
+    assert np.isnan(columns["track_loss"][0]) and columns["track_loss"][1] == 0.125
+    assert columns["map_loss"][0] == 0.25 and np.isnan(columns["map_loss"][1])
+    assert list(columns["track_ms"]) == [0, 20]
+    assert list(columns["map_ms"]) == [1500, 0]
+    assert list(columns["dist_cm"]) == [0, 0.5]
+
+
+def synthetic_ray():
+    """A RayProfile of 12 samples with every loss band, rendered 3 cm in front of D."""
+    z = np.array([1.0, 1.3, 1.6, 1.9, 1.95, 1.99, 2.0, 2.01, 2.05, 2.1, 2.2, 2.3])
+    free = z < 2.0 - 0.06
+    centre = np.abs(z - 2.0) < 0.4 * 0.06
+    tail = (np.abs(z - 2.0) <= 0.06) & ~free & ~centre
+    values = [np.linspace(0, 1, 12)] * 4  # sdf, alpha, trans, weights: not drawn by band
+    return figures.RayProfile(z, np.arange(12) % 3 == 0, *values, free, centre, tail, 2.0, 1.97,
+                             0.06, 0.4)
+
+
+def test_the_ray_figure_draws_sum_w_z_at_the_rendered_depth_and_d_at_the_measured():
+    r = synthetic_ray()
+    fig = figures.draw_ray(r, "a ray")
+    for ax in fig.axes:
+        lines = {line.get_label(): line for line in ax.lines}
+        rendered = [line for label, line in lines.items() if "Eq. (4)" in label]
+        assert len(rendered) == 1
+        assert np.allclose(rendered[0].get_xdata(), r.depth)
+        assert np.allclose(lines["D, measured"].get_xdata(), r.depth_m)
+
+
+def test_each_sample_of_the_ray_figure_is_coloured_by_the_term_that_sees_it():
+    """The legend names each term's colour; the samples drawn in that colour are exactly the
+    ones its mask holds, in both columns."""
+    from matplotlib.colors import to_rgba
+    r = synthetic_ray()
+    fig = figures.draw_ray(r, "a ray")
+    masks = {
+        "free space, Eq. (9)": r.free,
+        "SDF centre band, Eq. (10)": r.centre,
+        "SDF tail, Eq. (10)": r.tail,
+        "no SDF term": ~(r.free | r.centre | r.tail),
+    }
+    assert all(mask.any() for mask in masks.values())
+    for ax in fig.axes[:2]:  # the top row: s at each sample
+        legend = {line.get_label(): to_rgba(line.get_color()) for line in ax.lines}
+        markers = [line for line in ax.lines if line.get_marker() in ("o", "D")]
+        for label, mask in masks.items():
+            drawn = [line.get_xdata() for line in markers
+                     if to_rgba(line.get_color()) == legend[label] and len(line.get_xdata())]
+            assert sorted(np.concatenate(drawn)) == sorted(r.z[mask]), label
+
+
+def test_the_central_pixel_is_the_valid_one_nearest_the_image_centre():
+    depth = torch.zeros(30, 50)  # H 30, W 50: centre (u, v) = (24.5, 14.5)
+    for v, u in ((14, 10), (5, 24), (20, 30)):
+        depth[v, u] = 1.0
+    best = min(((u - 24.5) ** 2 + (v - 14.5) ** 2, (u, v))
+               for v, u in torch.nonzero(depth > 0).tolist())[1]
+    assert figures.central_pixel(depth) == best == (30, 20)
+
+
+def test_the_tracking_figure_starts_where_the_run_would(tiny_model, spy):
+    """Eq. (12) on the two previous estimates, in their order, and the previous estimate."""
+    scene, cfg, model = tiny_model
+    ids = list(range(10))
+    est = scene.poses[ids].copy()
+    est[4, :3, 3] += [0.02, -0.01, 0.03]  # motion that is not uniform
+    calls = spy("tracking_trace", lambda *args, **kwargs: "trace", module=figures)
+    spy("join_traces", lambda a, b: (a, b), module=figures)
+    drawn = spy("draw_tracking", lambda *args: "drawn", module=figures)
+    assert figures.figure_of_tracking(model, cfg, scene, ids, est, 5) == "drawn"
+    previous = torch.tensor(est[4], dtype=torch.float32)
+    before = torch.tensor(est[3], dtype=torch.float32)
+    assert [c["cfg"].tracker for c in calls] == ["adam", "lm"]  # both trackers, alike
+    for c in calls:
+        guess, last = c["starts"].values()
+        torch.testing.assert_close(guess, dfslam.const_velocity(previous, before))
+        torch.testing.assert_close(last, previous)
+        assert np.array_equal(c["gt"], scene.poses[5])
+    adam, lm = calls
+    assert adam["iters"] == cfg.track_iters * 3 // 2
+    assert lm["iters"] == cfg.lm_iters + cfg.lm_iters // 2
+    budgets = list(drawn[0]["budgets"].values())
+    assert budgets == [cfg.track_iters - 1, cfg.lm_iters]  # Adam never evaluates its last step
+
+
+def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped(tiny_model):
+    scene, _, model = tiny_model
+    cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
+    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=1.0)  # stops after its first step
+    frame = (colour, depth)
+    a_start = {"Adam, a": start}
+    b_start = {"Levenberg-Marquardt, a": start}
+    a = figures.tracking_trace(model, cfg, scene.K, frame, a_start, gt.numpy(), iters=4, seed=5)
+    b = figures.tracking_trace(model, lm, scene.K, frame, b_start, gt.numpy(), iters=4, seed=5)
+    assert b.loss.shape == (1, 2)  # the start and one step
+    t = figures.join_traces(a, b)
+    assert t.starts == ("Adam, a", "Levenberg-Marquardt, a")
+    assert t.loss.shape == (2, 4) and np.isnan(t.loss[1, 2:]).all()
+    np.testing.assert_array_equal(t.trans_cm[1, :2], b.trans_cm[0])
+    fig = figures.draw_tracking(t, "t", {"Adam: 3": 3, "LM: 1": 1})
+    lines = fig.axes[1].get_lines()
+    drawn = [line for line in lines if line.get_label() in t.starts]
+    np.testing.assert_array_equal(drawn[0].get_ydata(), t.trans_cm[0])
+    np.testing.assert_array_equal(drawn[1].get_ydata(), t.trans_cm[1])
+    assert drawn[1].get_linestyle() == "--"
+    budgets = [line for line in lines if line.get_label().startswith(("Adam:", "LM:"))]
+    assert [line.get_xdata()[0] for line in budgets] == [3, 1]
+
+
+def test_the_rotation_error_is_the_angle_of_the_relative_rotation():
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        a, b = Rotation.random(2, random_state=rng).as_matrix()
+        T = np.eye(4)
+        gt = np.eye(4)
+        T[:3, :3] = a
+        gt[:3, :3] = b
+        gt[:3, 3] = [0.03, 0, -0.04]
+        trans_cm, rot_deg = figures.pose_error(T, gt)
+        assert trans_cm == pytest.approx(5.0)
+        angle = np.degrees(Rotation.from_matrix(a.T @ b).magnitude())
+        assert rot_deg == pytest.approx(angle, abs=1e-6)
+
+
+def test_the_window_figure_reads_the_runs_mapped_frames(tiny_model, spy):
+    scene, cfg, _ = tiny_model
+    ids = list(range(0, 20, 2))  # frame numbers differ from positions
+    est = scene.poses[ids]
+    map_loss = np.full(len(ids), np.nan)
+    map_loss[[0, 2, 4, 7]] = 0.1
+    calls = spy("window_choice", module=figures)
+    spy("draw_window", lambda *args: "drawn", module=figures)
+    assert figures.figure_of_window(cfg, scene, ids, est, {"map_loss": map_loss}) == "drawn"
+    assert calls[0]["frames"] == [0, 4, 8, 14]
+    for kf, n in zip(calls[0]["keyframes"], (0, 2, 4, 7)):
+        assert np.allclose(kf.c2w.numpy(), est[n], atol=1e-6)
+
+
+def window_choice_of(chosen):
+    """A WindowChoice of five keyframes (frames 0-16) and frame 20; `chosen` indexes keyframes."""
+    rng = np.random.default_rng(0)
+    forward = rng.normal(size=(6, 3))
+    return figures.WindowChoice(
+        frames=np.array([0, 4, 8, 12, 16, 20]),
+        overlap=np.array([0.1, 0.5, 0.2, 0.6, 0.3]),
+        window=chosen,
+        centres=rng.normal(size=(6, 3)),
+        forward=forward / np.linalg.norm(forward, axis=1, keepdims=True),
+    )
+
+
+def test_the_window_figure_marks_the_keyframes_select_window_returns():
+    from matplotlib.colors import to_rgba
+    w = window_choice_of([1, 3, 4])  # indices into the keyframes, not frame numbers
+    bars = figures.draw_window(w, 2, 5).axes[0]
+    faces = [to_rgba(patch.get_facecolor()) for patch in bars.patches[:5]]
+    orange = to_rgba("tab:orange")
+    assert [face == orange for face in faces] == [False, True, False, True, True]
+
+
+def test_each_window_arrow_points_along_its_cameras_optical_axis(tiny_model):
+    scene, cfg, _ = tiny_model
+    keyframes = []
+    for i in (0, 8, 16):
+        colour, depth, T = tiny_frame(scene, i)
+        keyframes.append(dfslam.make_keyframe(colour, depth, T, scene.depth_scale))
+    w = figures.window_choice(cfg, scene.K, keyframes, [0, 8, 16],
+                             torch.Generator().manual_seed(0))
+    R = scene.poses[[0, 8, 16], :3, :3]
+    assert np.allclose(w.forward, R[:, :, 2], atol=1e-6)  # a column of R: the camera's z
+    assert not np.allclose(R[:, :, 2], R[:, 2, :], atol=0.1)  # which its row is not
+
+    top = figures.draw_window(w, 2, 5).axes[1]
+    drawn = []
+    for quiver in top.collections:
+        if hasattr(quiver, "U"):
+            drawn += [[*xy, u, v] for xy, u, v in zip(quiver.get_offsets(), quiver.U, quiver.V)]
+    expected = np.concatenate([w.centres[:, :2], w.forward[:, :2]], 1)
+    assert np.allclose(sorted(map(list, expected)), sorted(drawn), atol=1e-6)
+
+
+def test_the_glance_figures_aligned_curve_is_each_frames_error_after_the_ates_alignment():
+    scene = dfslam.load_scene(TINY)
+    ids = list(range(20))
+    gt = scene.poses[ids]
+    turn = Rotation.from_euler("z", 20, degrees=True).as_matrix()
+    est = gt.copy()
+    est[:, :3, 3] = gt[:, :3, 3] @ turn.T + [0.5, 0, 0]  # a rigid motion away
+    est[:, :3, 3] += np.random.default_rng(0).normal(0, 0.01, (20, 3))  # and 1 cm of noise
+    steps = {
+        "frame": np.arange(20.0),
+        "dist_cm": np.zeros(20),
+        "track_loss": np.ones(20),
+        "map_loss": np.ones(20),
+    }
+    fig = figures.figure_of_glance(scene, ids, est, steps)
+    aligned = fig.axes[0].lines[1]
+    expected = dfslam.aligned_errors(est[:, :3, 3], gt[:, :3, 3])
+    assert np.allclose(aligned.get_ydata(), expected)
+    ate = dfslam.ate(est[:, :3, 3], gt[:, :3, 3])["ate_rmse_cm"]
+    assert 0.5 < ate < 3
+    assert f"ATE RMSE {ate:.2f} cm" in aligned.get_label()
+
+
+def test_the_model_size_figures_dense_grid_has_the_geometrys_finest_cells(spy):
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config(scene.config)
+    calls = spy("model_sizes", lambda cfg, cell: (np.ones(2), np.ones(2), np.ones(2)),
+                module=figures)
+    spy("draw_model_sizes", lambda *args: "drawn", module=figures)
+    figures.figure_of_model_size(cfg, scene.bound)
+    finest = dfslam.SceneModel(cfg, scene.bound).geo
+    reso = finest.basis[-1].shape[-1]
+    cell = finest.periods[-1].item() / (reso - 1)  # a tile spans reso - 1 cells (end nodes)
+    assert calls[0]["cell"] == pytest.approx(cell, rel=1.5 / reso)
+
+
+def test_upright_surface_counts_only_where_its_neighbouring_pixels_have_depth():
+    depth = torch.full((48, 64), 2.0)
+    depth[10, 20] = 0  # one hole: it, the pixel left of it and the one above it drop out
+    level = torch.tensor([
+        [1.0, 0, 0, 0],
+        [0, 0, 1, 0],
+        [0, -1, 0, 1.5],
+        [0, 0, 0, 1],
+    ])
+    assert len(figures.upright_heights(depth, level, K_SMALL, 2)) == 47 * 63 - 3
+
+
+def test_the_slice_height_leaves_out_the_floors_clutter_below_the_height_quantile():
+    rng = np.random.default_rng(1)
+    walls = rng.uniform(0, 2.4, 5000)
+    clutter = rng.uniform(0.0, 0.02, 700)  # more in one bin than anything else, at the floor
+    objects = rng.uniform(1.0, 1.04, 300)
+    assert figures.slice_height(np.concatenate([walls, clutter, objects])) == pytest.approx(
+        1.02, abs=0.04)
+
+
+def test_the_cameras_up_is_the_mean_of_a_column_of_r_not_a_row():
+    T = np.eye(4)
+    T[:3, :3] = [[0, 0, 1], [1, 0, 0], [0, 1, 0]]  # camera y along world z; R's row 1 is x
+    assert figures.up_axis(np.stack([T, T])) == 2
+
+
+def test_the_ground_truths_section_is_drawn_on_the_slices_own_two_axes(tiny_model):
+    scene, cfg, model = tiny_model
+    verts, faces, _ = reconstruct.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    g = figures.factor_slice(model, 1, 0.2, (verts, faces), pixels=30)  # a slice y = 0.2 m
+    assert g.axes == (0, 2)
+    expected = figures.mesh_section(verts, faces, 1, 0.2)[..., [0, 2]]
+    assert len(expected) > 50 and np.allclose(g.section, expected)
+    fig = figures.draw_factor_slice(g)
+    segments = [c.get_segments() for ax in fig.axes for c in ax.collections
+                if c.get_label() == "ground-truth mesh"]
+    assert len(segments) == 1 and np.allclose(np.array(segments[0]), expected)
+
+
+def text_past_the_edges(fig):
+    """What of fig, once drawn, reaches past its edges (by more than a pixel): each axes with
+    its title, labels and tick labels, and each figure legend and the title."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    edge = fig.bbox
+    parts = [(f"axes {k}", ax.get_tightbbox(renderer)) for k, ax in enumerate(fig.axes)]
+    parts += [("legend", legend.get_window_extent(renderer)) for legend in fig.legends]
+    if fig._suptitle is not None:
+        parts.append(("title", fig._suptitle.get_window_extent(renderer)))
+    past = []
+    for name, box in parts:
+        if box.x0 < edge.x0 - 1 or box.y0 < edge.y0 - 1 or box.x1 > edge.x1 + 1 or \
+                box.y1 > edge.y1 + 1:
+            past.append((name, box.bounds, edge.bounds))
+    return past
+
+
+def test_every_figure_lays_itself_out_with_no_label_past_its_edges(tiny_model):
+    """Each figure, drawn from numbers like a real run's (fr1/rpy's tracking losses of 0.7-1.5,
+    whose log ticks read 7 x 10^-1; a long title), keeps every label and tick label inside."""
+    scene, cfg, model = tiny_model
+    rng = np.random.default_rng(0)
+    H, W = 60, 80
+    colour = rng.random((H, W, 3))
+    depth = rng.uniform(0.5, 3.0, (H, W))
+    drawn = {"view": figures.draw_view(colour, colour, depth, depth + 0.01, 0.06, frame=36)}
+
+    steps = np.arange(19)
+    loss = np.stack([1.5 * 0.7 ** (steps / 18), 1.4 - 0.7 * steps / 18, *[np.nan * steps] * 2])
+    loss[2:, :5] = [1.2, 0.9, 0.75, 0.72, 0.71]
+    error = np.abs(rng.normal(3, 2, loss.shape)) * np.isfinite(loss)
+    t = figures.TrackTrace(
+        starts=("Adam, from constant velocity, Eq. (12)", "Adam, from the previous pose",
+                "Levenberg-Marquardt, from constant velocity, Eq. (12)",
+                "Levenberg-Marquardt, from the previous pose"),
+        loss=loss, trans_cm=10 * error, rot_deg=error, kept=np.array([18, 18, 4, 4]),
+        poses=np.tile(np.eye(4), (*loss.shape, 1, 1)))
+    title = "Tracking (Eq. 11-12): frame 361 again on the final map"
+    drawn["tracking"] = figures.draw_tracking(t, title, {"Adam: the budget's 14 steps": 14,
+                                                         "Levenberg-Marquardt: 3 steps": 3})
+
+    values = [np.linspace(0, 1, 40)] * 6
+    bands = [np.ones(40, bool)] * 3
+    drawn["ray"] = figures.draw_ray(figures.RayProfile(*values, *bands, 0.5, 0.5, 0.06, 0.4),
+                                     "One ray of frame 361 through Eq. (2)-(4)")
+    drawn["window"] = figures.draw_window(window_choice_of([1, 3, 4]), 2, 10)
+    n = 723
+    run_steps = {"frame": np.arange(n, dtype=float), "dist_cm": rng.random(n) * 10,
+                 "track_loss": rng.uniform(0.5, 1.5, n), "map_loss": rng.uniform(0.01, 0.1, n)}
+    drawn["glance"] = figures.draw_glance(run_steps, rng.random(n) * 10)
+    drawn["model_size"] = figures.figure_of_model_size(cfg, scene.bound)
+    verts, faces, _ = reconstruct.read_ply(os.path.join(TINY, "mesh_gt.ply"))
+    g = figures.factor_slice(model, 2, 0.5, (verts, faces), pixels=30)
+    drawn["factor_grids"] = figures.draw_factor_slice(g)
+    path = rng.normal(0, 1, (50, 3)).cumsum(0)
+    drawn["trajectory"] = figures.draw_trajectory(path, path + 0.01, 2)
+
+    for name, fig in drawn.items():
+        assert fig.get_layout_engine() is not None, name  # it lays itself out
+        assert text_past_the_edges(fig) == [], name
+
+
+def test_a_figure_drawn_twice_is_the_same_png(tmp_path):
+    values = [np.linspace(0, 1, 5)] * 6  # z, surface, sdf, alpha, trans, weights
+    bands = [np.ones(5, bool)] * 3
+    r = figures.RayProfile(*values, *bands, 0.5, 0.5, 0.06, 0.4)
+    for name in ("a", "b"):
+        figures.save_figure(figures.draw_ray(r, "a ray"), str(tmp_path / f"{name}.png"), 50)
+    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+    assert b"tIME" not in (tmp_path / "a.png").read_bytes()  # no timestamp chunk
+
+
 # ---- data/evaluate.py: mesh accuracy and completion ------------------------------------------
 def test_mesh_metrics_against_itself_and_a_shifted_copy():
-    mesh_metrics = data_script("evaluate").mesh_metrics
+    mesh_metrics = evaluate.mesh_metrics
     verts = np.array([
         [0, 0, 0],
         [1, 0, 0],
@@ -3636,8 +3602,9 @@ def test_mesh_metrics_against_itself_and_a_shifted_copy():
 
 
 def fake_run(tmp_path, scene_dir, mesh=True):
-    """A run folder as dfslam.py leaves it, for a scene: config.json, metrics.json, and as
-    mesh.ply the ground-truth mesh culled by the scene's views (a perfect reconstruction)."""
+    """A run folder as dfslam.py leaves it, for a scene: config.json and metrics.json (no
+    map.pt), and as mesh.ply the ground-truth mesh culled by the scene's views (a perfect
+    reconstruction)."""
     run = tmp_path / "run"
     run.mkdir()
     scene = dfslam.load_scene(str(scene_dir))
@@ -3645,54 +3612,153 @@ def fake_run(tmp_path, scene_dir, mesh=True):
     (run / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
     (run / "metrics.json").write_text(json.dumps({"scene": str(scene_dir), "psnr_db": 30.0}))
     if mesh:
-        verts, faces, _ = data_script("evaluate").read_ply(os.path.join(TINY, "mesh_gt.ply"))
+        verts, faces, _ = reconstruct.read_ply(os.path.join(TINY, "mesh_gt.ply"))
         ids = range(len(scene.colour_paths))
         poses = dfslam.read_poses(os.path.join(TINY, "traj.txt"), len(ids))
-        views = dfslam.input_views(scene, ids, poses)
-        used, faces = dfslam.cull_unseen(verts, faces, views, scene.K, cfg.tr)
-        dfslam.write_ply(run / "mesh.ply", verts[used], faces)
+        views = reconstruct.input_views(scene, ids, poses)
+        used, faces = reconstruct.cull_unseen(verts, faces, views, scene.K, cfg.tr)
+        reconstruct.write_ply(run / "mesh.ply", verts[used], faces)
     return run
 
 
-def test_evaluate_scores_the_ground_truth_mesh_against_itself_and_adds_to_metrics(tmp_path,
-                                                                                   capsys):
+def test_evaluate_scores_the_ground_truth_mesh_against_itself_and_adds_to_metrics(tmp_path):
     scene = copy_tiny(tmp_path / "scene", 3)
     shutil.copy(os.path.join(TINY, "mesh_gt.ply"), scene / "mesh_gt.ply")
-    run = fake_run(tmp_path, scene)
-    assert data_script("evaluate").main([str(run)]) == 0
-    metrics = json.load(open(run / "metrics.json"))
+    run_dir = fake_run(tmp_path, scene)
+    run = reconstruct.open_scene(str(run_dir))
+    gt, why = evaluate.ground_truth(run)
+    assert why == ""
+    scores = evaluate.mesh_scores(str(run_dir), run.cfg, gt)
+    assert scores["acc_cm"] < 1
+    assert scores["comp_cm"] < 1  # the protocol's sampling floor
+    assert scores["comp_ratio_pct"] > 99.9
+    metrics = reconstruct.add_metrics(str(run_dir), scores)
+    assert metrics == json.load(open(run_dir / "metrics.json"))
     assert metrics["psnr_db"] == 30.0  # the run's own numbers stay
-    assert metrics["acc_cm"] < 1
-    assert metrics["comp_cm"] < 1  # the protocol's sampling floor
-    assert metrics["comp_ratio_pct"] > 99.9
-    printed = capsys.readouterr().out
-    assert "acc_cm" in printed
-    assert "comp_ratio_pct" in printed
-    assert "scene" in printed
+    assert metrics["acc_cm"] == scores["acc_cm"]
+    row = evaluate.table_row("tiny", metrics)
+    for key in ("scene", "acc_cm", "comp_ratio_pct", "psnr_db"):
+        assert key in row
+
+
+def test_a_scene_without_a_ground_truth_mesh_or_poses_is_not_scored_and_says_why(tmp_path):
+    """A real recording has no mesh_gt.ply: the mesh is not scored, and the reason is given;
+    a mesh asked for with --gt-mesh where no pose can cull it is bad input."""
+    scene = copy_tiny(tmp_path / "scene", 3)
+    run = reconstruct.open_scene(str(fake_run(tmp_path, scene)))
+    gt, why = evaluate.ground_truth(run)
+    assert gt is None and "no mesh_gt.ply (give one with --gt-mesh)" in why
+
+    shutil.copy(os.path.join(TINY, "mesh_gt.ply"), scene / "mesh_gt.ply")
+    (scene / "traj.txt").unlink()
+    run = reconstruct.open_scene(str(tmp_path / "run"))
+    gt, why = evaluate.ground_truth(run)
+    assert gt is None and "ground-truth pose" in why
+    with pytest.raises(dfslam.InputError, match="no ground-truth pose for every frame"):
+        evaluate.ground_truth(run, str(scene / "mesh_gt.ply"))
+
+
+def test_the_mesh_of_a_map_without_surface_is_bad_input(tmp_path):
+    scene = copy_tiny(tmp_path / "scene", 3)
+    run_dir = fake_run(tmp_path, scene)
+    reconstruct.write_ply(run_dir / "mesh.ply", np.zeros((0, 3)), np.zeros((0, 3), int))
+    with pytest.raises(dfslam.InputError, match="no faces"):
+        evaluate.mesh_scores(str(run_dir), dfslam.Config(), None)
 
 
 @pytest.mark.parametrize("kind,message", [
     ("no run", "no such folder (run dfslam.py first)"),
     ("no metrics", "metrics.json: not there or not JSON"),
-    ("no scene mesh", "no mesh_gt.ply"),
-    ("no poses", "no traj.txt"),
     ("unreadable mesh", "not a binary little-endian PLY"),
-    ("no mesh", "mesh.ply"),
+    ("no map", "map.pt: not there (the run did not finish its loop)"),
 ])
 def test_evaluate_exits_2_with_one_line_on_bad_input(tmp_path, capsys, kind, message):
-    scene = copy_tiny(tmp_path / "scene", 3, traj=kind != "no poses")
-    if kind != "no scene mesh":
-        shutil.copy(os.path.join(TINY, "mesh_gt.ply"), scene / "mesh_gt.ply")
-    run = fake_run(tmp_path, scene, mesh=kind != "no mesh")
+    """Each before any work is done: the ground-truth mesh is read before the map."""
+    scene = copy_tiny(tmp_path / "scene", 3)
+    shutil.copy(os.path.join(TINY, "mesh_gt.ply"), scene / "mesh_gt.ply")
+    run = fake_run(tmp_path, scene, mesh=False)
     if kind == "no run":
         run = tmp_path / "elsewhere"
     if kind == "no metrics":
         (run / "metrics.json").unlink()
     if kind == "unreadable mesh":
         (scene / "mesh_gt.ply").write_text("ply\nformat ascii 1.0\nend_header\n")
-    assert data_script("evaluate").main([str(run)]) == 2
-    err = capsys.readouterr().err
-    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert evaluate.main([str(run)]) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err and len(captured.err.strip().splitlines()) == 1, captured.err
+    assert captured.out == ""  # nothing done, nothing said
+    if kind == "no map":
+        for script in (reconstruct, figures):
+            assert script.main([str(run)]) == 2
+            assert message in capsys.readouterr().err
+
+
+# ---- The quick start, end to end: dfslam.py, then data/evaluate.py ---------------------------
+def test_slow_end_to_end_tiny_tracks_under_1cm_and_writes_its_outputs(tiny_run):
+    scene, metrics, out = tiny_run
+    assert metrics["n_frames"] == 40
+    assert metrics["ate_rmse_cm"] < 1.0
+    lines = open(os.path.join(out, "traj_est.txt")).read().splitlines()
+    assert len(lines) == 40
+    assert all(len(line.split()) == 8 for line in lines)
+    first = np.array(lines[0].split(), dtype=float)
+    assert np.allclose(first[1:4], scene.poses[0][:3, 3], atol=1e-6)  # frame 0 is the GT origin
+    assert len(open(os.path.join(out, "traj_gt.txt")).read().splitlines()) == 40
+    for name in ("mesh.ply", "trajectory.png", "map.pt", "view_000000.png", "config.json"):
+        assert os.path.getsize(os.path.join(out, name)) > 0
+    pngs = sorted(os.listdir(os.path.join(out, "figures")))
+    assert pngs == [f"{name}.png" for name in FIGURES]
+    steps = figures.read_steps(os.path.join(out, "steps.txt"))
+    mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
+    assert list(mapped) == list(range(0, 40, 4)) + [39]  # every 4th frame and the last
+    tracked = np.loadtxt(os.path.join(out, "traj_tracked.txt"))[:, 1:4]
+    gap = 100 * np.linalg.norm(tracked - scene.poses[:, :3, 3], axis=1)
+    assert np.allclose(steps["dist_cm"], gap, atol=1e-4)  # the printed |t - t_gt|
+    as_tracked = dfslam.ate(tracked, scene.poses[:, :3, 3])
+    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(as_tracked["ate_rmse_cm"], abs=1e-5)
+    assert metrics["depth_l1_cm"] < 2
+    assert metrics["psnr_db"] > 25
+
+
+def test_slow_end_to_end_tiny_reconstruction_and_its_evaluation(tiny_run):
+    """data/evaluate.py added the mesh metrics to the run's metrics.json; they are those of the
+    run's mesh.ply against mesh_gt.ply culled at the ground-truth poses."""
+    scene, metrics, out = tiny_run
+    assert metrics["acc_cm"] < 2
+    assert metrics["comp_cm"] < 2
+    assert metrics["comp_ratio_pct"] > 95
+    v, f, c = reconstruct.read_ply(os.path.join(out, "mesh.ply"))
+    assert len(f) > 1000
+    assert c is not None
+    run = reconstruct.open_scene(out)
+    gt, _ = evaluate.ground_truth(run)
+    again = evaluate.mesh_scores(out, run.cfg, gt)
+    assert again == {k: metrics[k] for k in ("acc_cm", "comp_cm", "comp_ratio_pct")}
+
+    model, cfg, poses = dfslam.load_map(os.path.join(out, "map.pt"))
+    assert cfg == dfslam.as_config(json.load(open(os.path.join(out, "config.json"))))
+    assert poses.shape == (40, 4, 4)
+    est = np.loadtxt(os.path.join(out, "traj_est.txt"))[:, 1:4]
+    assert np.allclose(poses[:, :3, 3], est, atol=1e-6)
+    x = torch.tensor(scene.poses[10][:3, 3], dtype=torch.float32)[None]
+    with torch.no_grad():
+        assert model.sdf(x).item() > 0  # a camera centre is in free space
+
+
+def test_slow_tracking_recovers_a_perturbed_pose(tiny_run):
+    scene, _, out = tiny_run
+    model, cfg, _ = dfslam.load_map(os.path.join(out, "map.pt"))
+    colour, depth, gt = tiny_frame(scene, 20)
+    xi = torch.tensor([0.015, -0.01, 0.01, 0.02, -0.025, 0.015])  # 2.06 cm, 2.07 degrees
+    start = gt @ dfslam.se3_exp(xi)
+    assert (start - gt)[:3, 3].norm() >= 0.02
+    cfg = dataclasses.replace(cfg, track_iters=120)
+    g = torch.Generator().manual_seed(0)
+    T, loss = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
+    assert isinstance(loss, float)
+    assert (T - gt)[:3, 3].norm() < 3e-3
+    cos = ((T[:3, :3].T @ gt[:3, :3]).trace().item() - 1) / 2
+    assert math.degrees(math.acos(min(1.0, cos))) < 0.3
 
 
 # ---- data/: the converters (TUM RGB-D and ScanNet into the scene layout) ---------------------
@@ -3974,7 +4040,7 @@ def test_scannet_frames_count_from_the_first_frame_with_a_pose(tmp_path):
     assert dfslam.load_scene(str(tmp_path / "out")).timestamps == ["2", "3", "4"]
 
 
-# ---- real frames: three of TUM RGB-D fr1/rpy (data/freiburg1_rpy, CC BY 4.0) ------------------
+# ---- real frames: three of TUM RGB-D fr1/rpy (data/freiburg1_rpy, CC BY 4.0) -----------------
 FR1_RPY = os.path.join(HERE, "data", "freiburg1_rpy")
 
 
@@ -4134,7 +4200,7 @@ def test_converters_exit_2_with_one_line_on_bad_input(tmp_path, capsys, script, 
     assert message in err and len(err.strip().splitlines()) == 1, err
 
 
-# ---- data/make_tiny.py ------------------------------------------------------------------------
+# ---- data/make_tiny.py -----------------------------------------------------------------------
 def test_make_tiny_regenerates_the_bundled_scene(tmp_path):
     make_tiny = data_script("make_tiny")
     make_tiny.main(["--out", str(tmp_path), "--frames", "2"])  # the same first two frames

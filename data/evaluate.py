@@ -1,23 +1,27 @@
 # SPDX-License-Identifier: MIT
-"""Evaluate a dfslam run's mesh against the scene's ground truth: accuracy, completion and
-completion ratio by the NICE-SLAM protocol, the mesh columns of the paper's Table 1.
+"""Evaluate a finished dfslam run: its mesh and re-rendered views, their scores against the input
+and the ground truth, and the figures of the method at work.
 
     python dfslam.py --scene data/tiny
     python data/evaluate.py out/tiny
 
-It reads what the run wrote (metrics.json names the scene, config.json holds the run's Config,
-mesh.ply is the reconstruction) and the scene's mesh_gt.ply (or --gt-mesh) and traj.txt.
-- The ground-truth mesh is culled as the run culled its own: faces that no input view saw are
-  dropped, with the views at their ground-truth poses.
-- Then mesh_samples points are drawn on each mesh by area. Accuracy is the mean distance from
+It reads what the run wrote (metrics.json names the scene, config.json and map.pt hold the
+run's Config, map and final poses) through dfslam.py's own functions, then:
+- data/reconstruct.py: mesh.ply, and every eval_every-th input view re-rendered at its estimated
+  pose, for depth L1 and PSNR (n_pictures of them drawn as view_NNNNNN.png);
+- with the scene's mesh_gt.ply (or --gt-mesh) and ground-truth poses, the mesh columns of the
+  paper's Table 1 by the NICE-SLAM protocol: the ground-truth mesh is culled as the run culled
+  its own (faces that no input view saw are dropped, with the views at their ground-truth
+  poses); mesh_samples points are drawn on each mesh by area; accuracy is the mean distance from
   a reconstructed sample to the nearest ground-truth one, completion the reverse, and the
-  completion ratio the % of ground-truth samples within comp_threshold of the reconstruction.
-- The row is printed and its numbers are added to the run's metrics.json.
-Bad input (no run there, a scene without a mesh or poses, a mesh it cannot read) exits 2 with
-one line naming the file. Needs dfslam.py (one folder up) and scipy.
+  completion ratio the % of ground-truth samples within comp_threshold of the reconstruction;
+- data/figures.py: the six figures in figures/ and trajectory.png.
+The numbers are added to the run's metrics.json as each is known, and the row is printed.
+Without a ground-truth mesh (a real recording) the mesh scores are skipped and it says so.
+Bad input (no run there, a run without its map, a mesh it cannot read) exits 2 with one line
+naming the file. Needs dfslam.py (one folder up), scipy and matplotlib.
 """
 import argparse
-import json
 import os
 import sys
 
@@ -26,10 +30,10 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
+import figures  # noqa: E402  (beside this file)
+import reconstruct  # noqa: E402  (beside this file)
 
 need = dfslam.need
-
-read_ply = dfslam.read_ply  # the reader beside dfslam.write_ply
 
 
 def sample_surface(verts, faces, n, seed):
@@ -61,72 +65,85 @@ def mesh_metrics(rec, gt, n, seed, threshold):
     }
 
 
-def read_json(path):
-    """A JSON file the run wrote, its errors naming it."""
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, ValueError) as e:
-        raise dfslam.InputError(f"{path}: not there or not JSON ({e})") from None
+def ground_truth(run, gt_mesh=None):
+    """The ground-truth mesh (verts, faces) of a run (reconstruct.RunScene), culled by the
+    run's input views at their ground-truth poses, and "" -> or (None, why) when the scene has
+    none. A mesh given as gt_mesh must be scored: without the poses to cull it, bad input."""
+    scene = run.scene
+    name = run.metrics["scene"]
+    path = gt_mesh or scene.gt_mesh
+    if not path:
+        return None, f"{name} has no mesh_gt.ply (give one with --gt-mesh)"
+
+    gt_poses = None
+    if scene.poses is not None and np.isfinite(scene.poses[run.ids]).all():
+        gt_poses = scene.poses[run.ids]
+    if gt_poses is None and not gt_mesh:
+        return None, f"{name}: not every frame of the run has a ground-truth pose to cull by"
+    need(gt_poses is not None, f"{name}: no ground-truth pose for every frame of the run (a "
+         "traj.txt), so the ground-truth mesh cannot be culled by its views")
+
+    verts, faces, _ = reconstruct.read_ply(path)
+    views = reconstruct.input_views(scene, run.ids, gt_poses)
+    used, faces = reconstruct.cull_unseen(verts, faces, views, scene.K, run.cfg.tr)
+    return (verts[used], faces), ""
 
 
-def quiet(message):
-    """A log that says nothing: the run already said it."""
-
-
-def evaluate(run_dir, gt_mesh=None):
-    """The mesh metrics of the run in run_dir against its scene's ground truth -> a dict."""
-    need(os.path.isdir(run_dir), f"{run_dir}: no such folder (run dfslam.py first)")
-    metrics = read_json(os.path.join(run_dir, "metrics.json"))
-    need("scene" in metrics, f"{run_dir}/metrics.json: names no scene (re-run dfslam.py)")
-    cfg = dfslam.as_config(read_json(os.path.join(run_dir, "config.json")),
-                           f"{run_dir}/config.json")
-    scene = dfslam.prepare_scene(dfslam.load_scene(metrics["scene"]), cfg, log=quiet)
-    ids = dfslam.frame_ids(cfg, scene)
-
-    gt_mesh = gt_mesh or scene.gt_mesh
-    need(gt_mesh, f"{metrics['scene']}: no mesh_gt.ply (give one with --gt-mesh)")
-    need(scene.poses is not None, f"{metrics['scene']}: no traj.txt, so the ground-truth mesh "
-         "cannot be culled at the ground-truth poses")
-    gt_poses = scene.poses[ids]
-    need(np.isfinite(gt_poses).all(), f"{metrics['scene']}: a frame of the run has no "
-         "ground-truth pose, so the ground-truth mesh cannot be culled by its view")
-
-    rec_verts, rec_faces, _ = read_ply(os.path.join(run_dir, "mesh.ply"))
-    need(len(rec_faces), f"{run_dir}/mesh.ply: no faces (the map holds no surface)")
-    gt_verts, gt_faces, _ = read_ply(gt_mesh)
-    views = dfslam.input_views(scene, ids, gt_poses)
-    used, gt_faces = dfslam.cull_unseen(gt_verts, gt_faces, views, scene.K, cfg.tr)
-    return mesh_metrics((rec_verts, rec_faces), (gt_verts[used], gt_faces),
-                        cfg.mesh_samples, cfg.seed, cfg.comp_threshold)
+def mesh_scores(run_dir, cfg, gt):
+    """Accuracy, completion and completion ratio of the run's mesh.ply against the culled
+    ground truth gt (verts, faces) -> a dict."""
+    path = os.path.join(run_dir, "mesh.ply")
+    rec_verts, rec_faces, _ = reconstruct.read_ply(path)
+    need(len(rec_faces), f"{path}: no faces (the map holds no surface)")
+    return mesh_metrics((rec_verts, rec_faces), gt, cfg.mesh_samples, cfg.seed,
+                        cfg.comp_threshold)
 
 
 def table_row(name, m):
-    """The paper's Table 1 row for one scene: accuracy, completion, ratio, depth L1."""
-    cols = [k for k in ("acc_cm", "comp_cm", "comp_ratio_pct", "depth_l1_cm") if k in m]
+    """The paper's Table 1 row for one scene: accuracy, completion, ratio, depth L1, PSNR."""
+    keys = ("acc_cm", "comp_cm", "comp_ratio_pct", "depth_l1_cm", "psnr_db")
+    cols = [k for k in keys if k in m]
     header = f"  {'scene':<10}" + "".join(f"{k:>15}" for k in cols)
     row = f"  {name:<10}" + "".join(f"{m[k]:>15.3f}" for k in cols)
     return header + "\n" + row
+
+
+def evaluate(run_dir, gt_mesh=None, device=None):
+    """Reconstruct, score and draw the run in run_dir, adding each number to its metrics.json
+    as it is known -> the metrics, the figures drawn, and why the mesh was not scored ("")."""
+    run = reconstruct.open_scene(run_dir)
+    gt, why = ground_truth(run, gt_mesh)  # first: a bad mesh stops it before the work
+    model, est = reconstruct.open_map(run_dir, device)
+
+    shown = reconstruct.shown_views(run.cfg, len(run.ids))
+    views, pictures = reconstruct.reconstruct(run_dir, run, model, est, shown)
+    figures.write_views(pictures, run.cfg, run_dir)
+    metrics = reconstruct.add_metrics(run_dir, views)
+
+    if gt is not None:
+        metrics = reconstruct.add_metrics(run_dir, mesh_scores(run_dir, run.cfg, gt))
+    drawn = figures.write_all(run_dir, model, run, est)
+    return metrics, drawn, why
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", help="the folder dfslam.py wrote (out/<scene name>)")
     ap.add_argument("--gt-mesh", help="ground-truth mesh (default: the scene's mesh_gt.ply)")
+    ap.add_argument("--device", help="where to render (default: the run's own)")
     args = ap.parse_args(argv)
     try:
-        mesh = evaluate(args.run, args.gt_mesh)
+        metrics, drawn, why = evaluate(args.run, args.gt_mesh, args.device)
     except dfslam.InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    path = os.path.join(args.run, "metrics.json")
-    metrics = {**read_json(path), **mesh}
-    with open(path, "w") as f:
-        json.dump(metrics, f, indent=1)
+    print(f"figures: {', '.join(drawn)} in {args.run}/figures/")
+    if why:
+        print(f"  accuracy and completion not scored: {why}")
     name = os.path.basename(os.path.normpath(metrics["scene"]))
     print(table_row(name, metrics))
-    print(f"  added to {path}")
+    print(f"  added to {os.path.join(args.run, 'metrics.json')}")
     return 0
 
 

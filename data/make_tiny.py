@@ -23,7 +23,7 @@ mesh_gt.ply (marching cubes of the analytic SDF, binary PLY).
                                                    # harder: photographs, clutter, own walk
 
 Deterministic: the same arguments give byte-identical files. Uses numpy, scipy and
-scikit-image (its photographs for --photo), imageio for the PNGs, and dfslam.py's PLY writer.
+scikit-image (its photographs for --photo), imageio for the PNGs, and reconstruct.py's PLY writer.
 """
 import argparse
 import json
@@ -38,7 +38,7 @@ from skimage import data, measure
 HERE = os.path.dirname(os.path.abspath(__file__))
 TOP = os.path.dirname(HERE)
 sys.path.insert(0, TOP)  # dfslam.py
-from dfslam import write_ply  # noqa: E402  (dfslam.py sits one folder up)
+from reconstruct import write_ply  # noqa: E402  (beside this file)
 from scene_layout import progress  # noqa: E402  (beside this file)
 
 ROOM_MIN = np.array([-1.6, -1.3, 0.0])  # world frame: metres, z up

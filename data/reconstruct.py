@@ -1,0 +1,352 @@
+# SPDX-License-Identifier: MIT
+"""The reconstruction of a finished dfslam run: its mesh, and its input views re-rendered.
+
+    python dfslam.py --scene data/tiny
+    python data/reconstruct.py out/tiny      # or data/evaluate.py, which runs this and more
+
+It reads the run's folder through dfslam.py's own functions (metrics.json names the scene,
+config.json holds the run's Config, map.pt the map and the final poses) and writes:
+- mesh.ply: marching cubes of the SDF s at mesh_voxel inside the bound, coloured by the colour
+  decoder, without the faces that no input view saw at its estimated pose (the authors' culling);
+- depth_l1_cm and psnr_db into metrics.json: every eval_every-th input view re-rendered at its
+  estimated pose through Eq. (2)-(6), compared where it has depth (the paper's Table 1 renders
+  the mesh instead, which needs a display: left out).
+Bad input (no run there, a run without its map) exits 2 with one line naming the file.
+Needs dfslam.py (one folder up) and scikit-image.
+"""
+import argparse
+import json
+import math
+import os
+import sys
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from skimage import measure
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import dfslam  # noqa: E402  (dfslam.py sits one folder up)
+from scene_layout import progress  # noqa: E402  (beside this file)
+
+need = dfslam.need
+
+
+# %% [markdown]
+# ## A run's folder
+#
+# What `dfslam.py` wrote: `metrics.json` names the scene, `config.json` holds the run's `Config`,
+# `map.pt` the map and the final poses. The scene is read again with the run's settings, so the
+# frames are the run's own (crop, downscale, stride).
+
+
+# %%
+def read_json(path):
+    """A JSON file the run wrote, its errors naming it."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise dfslam.InputError(f"{path}: not there or not JSON ({e})") from None
+
+
+def quiet(message):
+    """A log that says nothing: the run already said it."""
+
+
+class RunScene(NamedTuple):
+    """A finished run's metrics (dict), Config, prepared Scene and frame indices (N,)."""
+    metrics: dict
+    cfg: dfslam.Config
+    scene: dfslam.Scene
+    ids: list
+
+
+def open_scene(run_dir):
+    """The run in run_dir: its metrics.json and config.json, and its scene read again with that
+    Config -> RunScene."""
+    need(os.path.isdir(run_dir), f"{run_dir}: no such folder (run dfslam.py first)")
+    metrics = read_json(os.path.join(run_dir, "metrics.json"))
+    need("scene" in metrics, f"{run_dir}/metrics.json: names no scene (re-run dfslam.py)")
+    config = read_json(os.path.join(run_dir, "config.json"))
+    cfg = dfslam.as_config(config, f"{run_dir}/config.json")
+    scene = dfslam.load_scene(metrics["scene"])
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    return RunScene(metrics, cfg, scene, dfslam.frame_ids(cfg, scene))
+
+
+def open_map(run_dir, device=None):
+    """The run's map.pt -> (model, poses (N, 4, 4)), on device (None: the run's own)."""
+    path = os.path.join(run_dir, "map.pt")
+    need(os.path.exists(path), f"{path}: not there (the run did not finish its loop)")
+    model, _, est = dfslam.load_map(path, device)
+    return model, est
+
+
+# %% [markdown]
+# ## The mesh: marching cubes, culling, PLY
+#
+# Marching cubes of $s$ at `mesh_voxel`, coloured by the colour decoder, with the faces no input
+# frame saw removed (the authors' culling). PLY is written and read here without a mesh library.
+
+
+# %%
+def extract_mesh(model, bound, voxel, chunk):
+    """Marching cubes of the SDF at `voxel` spacing inside bound (3, 2), one x-slice at a time ->
+    verts (V, 3), faces (F, 3), vertex colours (V, 3) uint8 decoded from f_a(v)."""
+    dev = next(model.parameters()).device
+    axes = []
+    for lo, hi in bound:
+        axes.append(torch.arange(lo, hi + 1e-9, voxel, dtype=torch.float32))
+    yz = torch.cartesian_prod(axes[1], axes[2])  # (Y Z, 2)
+    with torch.no_grad():
+        slices = []
+        for x in axes[0]:
+            xs = x.expand(len(yz), 1)
+            points = torch.cat([xs, yz], 1).to(dev)  # (Y Z, 3)
+            sdf_x = model.sdf(points).cpu().numpy()
+            slices.append(sdf_x.reshape(len(axes[1]), -1))  # (Y, Z)
+        sdf = np.stack(slices)  # (X, Y, Z)
+        if not sdf.min() < 0 < sdf.max():  # no surface inside the bound
+            verts = np.zeros((0, 3))
+            faces = np.zeros((0, 3), np.int64)
+            colours = np.zeros((0, 3), np.uint8)
+            return verts, faces, colours
+
+        verts, faces = measure.marching_cubes(sdf, 0.0, spacing=(voxel,) * 3)[:2]  # outward
+        verts += [a[0].item() for a in axes]
+        rgb = []
+        for p in torch.from_numpy(verts).float().split(chunk):
+            f_a = model.app(p.to(dev))
+            rgb.append(model.color_decoder(f_a).cpu())
+        rgb = torch.cat(rgb)  # (V, 3)
+    return verts, faces, (rgb.numpy() * 255).round().astype(np.uint8)
+
+
+def cull_unseen(verts, faces, views, K, tr):
+    """Faces with a vertex some view (c2w (4, 4), depth (H, W)) saw in front, inside the image and
+    at most tr behind the depth (authors' culling) -> kept vertex ids, faces re-indexed."""
+    fx, fy, cx, cy = K
+    seen = np.zeros(len(verts), bool)  # (V,) seen by any view yet
+
+    for c2w, depth in views:
+        H, W = depth.shape
+        p = (verts - c2w[:3, 3]) @ c2w[:3, :3]  # camera coordinates (V, 3)
+        z = np.maximum(p[:, 2], 1e-6)
+        u = np.round(fx * p[:, 0] / z + cx)
+        v = np.round(fy * p[:, 1] / z + cy)
+        in_front = p[:, 2] > 0
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        ok = in_front & inside
+        rows = v.clip(0, H - 1).astype(int)
+        cols = u.clip(0, W - 1).astype(int)
+        d = np.where(ok, depth[rows, cols], 0)  # (V,) the depth measured there
+        seen |= ok & (d > 0) & (d + tr >= p[:, 2])
+
+    used, remap = np.unique(faces[seen[faces].any(1)], return_inverse=True)
+    return used, remap.reshape(-1, 3)
+
+
+# %%
+def write_ply(path, verts, faces, colours=None):
+    """Binary little-endian PLY: float x y z, uchar red green blue (if colours), triangles."""
+    names = ["x", "y", "z"]
+    fields = [("xyz", "<f4", 3)]
+    if colours is not None:
+        names += ["red", "green", "blue"]
+        fields += [("rgb", "u1", 3)]
+    v = np.zeros(len(verts), fields)
+    v["xyz"] = verts
+    if colours is not None:
+        v["rgb"] = colours
+    f = np.zeros(len(faces), [("n", "u1"), ("idx", "<i4", 3)])
+    f["n"] = 3
+    f["idx"] = faces
+
+    props = "".join(f"property {'float' if k < 3 else 'uchar'} {name}\n"
+                    for k, name in enumerate(names))
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n{props}"
+              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+    with open(path, "wb") as out:
+        out.write(header.encode())
+        out.write(v.tobytes() + f.tobytes())
+
+
+PLY_TYPES = dict(  # PLY's type names; numpy's own (int8, float32, ...) are allowed too
+    char="i1",
+    uchar="u1",
+    short="i2",
+    ushort="u2",
+    int="i4",
+    uint="u4",
+    float="f4",
+    double="f8",
+)
+
+
+def ply_dtype(name):
+    """A PLY property type -> a little-endian numpy type string."""
+    if name in PLY_TYPES:
+        return "<" + PLY_TYPES[name]
+    return "<" + np.dtype(name).str[1:]
+
+
+def read_ply(path):
+    """Vertices (V, 3), triangles (F, 3), colours (V, 3) or None of a binary little-endian PLY
+    (a vertex element of scalar properties, then a face element of one list property)."""
+    try:
+        with open(path, "rb") as fh:
+            head, _, body = fh.read().partition(b"end_header\n")
+    except OSError as e:
+        raise dfslam.InputError(f"{path}: {e.strerror}") from None
+    words = [line.split() for line in head.decode("ascii", "replace").splitlines()]
+    need(["format", "binary_little_endian", "1.0"] in words,
+         f"{path}: not a binary little-endian PLY (MeshLab can convert it)")
+    try:
+        counts = {w[1]: int(w[2]) for w in words if w[:1] == ["element"]}
+        props = [w[1:] for w in words if w[:1] == ["property"]]
+        vertex_type = [(name, ply_dtype(kind)) for kind, name in props[:-1]]
+        count_type, index_type = props[-1][1], props[-1][2]  # 'list uchar int vertex_indices'
+        face_type = [("n", ply_dtype(count_type)), ("i", ply_dtype(index_type), 3)]
+        v = np.frombuffer(body, vertex_type, counts["vertex"])
+        f = np.frombuffer(body, face_type, counts["face"], v.nbytes)["i"]
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise dfslam.InputError(f"{path}: not a triangle mesh this reader knows ({e})") from None
+
+    verts = np.stack([v[c] for c in "xyz"], 1).astype(float)
+    colours = None
+    if "red" in v.dtype.names:
+        colours = np.stack([v[c] for c in ("red", "green", "blue")], 1)
+    return verts, f.astype(np.int64), colours
+
+
+# %% [markdown]
+# ## The input views, re-rendered
+#
+# Every `eval_every`-th input view is rendered again at its estimated pose, every pixel with
+# measured depth, sampled as training samples it; depth L1 and PSNR compare it with the input
+# where it has depth.
+
+
+# %%
+def render_image(model, cfg, K, c2w, depth, gen):
+    """Render every pixel with measured depth of one view -> colour (H, W, 3), depth (H, W)."""
+    v, u = torch.nonzero(depth > 0, as_tuple=True)
+    rgb = depth.new_zeros(*depth.shape, 3)
+    d_hat = torch.zeros_like(depth)
+
+    with torch.no_grad():
+        for k in torch.arange(len(u), device=depth.device).split(cfg.render_chunk):
+            uv = torch.stack([u[k], v[k]], -1)  # (R, 2)
+            c2w_k = c2w.expand(len(k), 4, 4)
+            rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, c2w_k)
+            depth_m = depth[v[k], u[k]]
+            rgb_k, d_k, _, _ = dfslam.render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
+            rgb[v[k], u[k]] = rgb_k
+            d_hat[v[k], u[k]] = d_k
+    return rgb, d_hat
+
+
+
+# %%
+def input_views(scene, ids, poses):
+    """(c2w (4, 4), depth (H, W) numpy) of each frame ids[n] at poses[n], read as needed."""
+    for i, pose in zip(ids, poses):
+        yield pose, dfslam.read_frame(scene, i)[1].numpy()
+
+
+def write_mesh(path, model, cfg, scene, ids, est):
+    """mesh.ply: the SDF's zero level, without the faces that no input view (at its estimated
+    pose) saw. -> the number of faces kept."""
+    verts, faces, rgb = extract_mesh(model, scene.bound, cfg.mesh_voxel, cfg.render_chunk)
+    views = input_views(scene, ids, est)
+    used, faces = cull_unseen(verts, faces, views, scene.K, cfg.tr)
+    write_ply(path, verts[used], faces, rgb[used])
+    return len(faces)
+
+
+def view_scores(colour, depth, rgb_hat, d_hat):
+    """Depth L1 (cm) and PSNR (dB) of one re-rendered view against the input, over the pixels
+    with depth: colour (H, W, 3) in [0, 1], depth (H, W) metres."""
+    valid = depth > 0
+    l1 = 100 * (d_hat - depth)[valid].abs().mean().item()
+    mse = ((rgb_hat - colour)[valid] ** 2).mean().item()
+    return l1, -10 * math.log10(mse)
+
+
+def rerender_views(model, cfg, scene, ids, est, shown=(), log=None):
+    """Depth L1 (cm) and PSNR (dB), the means over every eval_every-th input view re-rendered
+    at its estimated pose, and for the positions in `shown` the images {frame number: (colour,
+    rgb, depth, d_hat)} (numpy) a picture of the view needs. A progress line into log."""
+    dev = next(model.parameters()).device
+    gen = torch.Generator(dev).manual_seed(cfg.seed)
+    evals = list(range(0, len(ids), cfg.eval_every))
+
+    l1 = []
+    psnr = []
+    pictures = {}
+    for k, n in enumerate(evals):
+        colour, depth = (t.to(dev) for t in dfslam.read_frame(scene, ids[n]))
+        c2w = torch.tensor(est[n]).float().to(dev)
+        rgb_hat, d_hat = render_image(model, cfg, scene.K, c2w, depth, gen)
+        scores = view_scores(colour, depth, rgb_hat, d_hat)
+        l1.append(scores[0])
+        psnr.append(scores[1])
+
+        if n in shown:
+            images = [t.cpu().numpy() for t in (colour, rgb_hat, depth, d_hat)]
+            pictures[ids[n]] = images
+        progress(k, len(evals), "re-rendered", log)
+
+    metrics = {"depth_l1_cm": float(np.mean(l1)), "psnr_db": float(np.mean(psnr))}
+    return metrics, pictures
+
+
+def shown_views(cfg, n_frames):
+    """The n_pictures positions, evenly among the re-rendered ones, that get a picture."""
+    evals = list(range(0, n_frames, cfg.eval_every))
+    picks = np.linspace(0, len(evals) - 1, cfg.n_pictures).round().astype(int)
+    return {evals[k] for k in picks}
+
+
+# %%
+def reconstruct(run_dir, run, model, est, shown=(), log=None):
+    """The run in run_dir (open_scene's run, its map and poses): mesh.ply written, then its
+    views re-rendered -> their depth L1 and PSNR, and the pictures' images (rerender_views)."""
+    cfg = run.cfg
+    views = len(range(0, len(est), cfg.eval_every))
+    print(f"{run_dir}: the mesh at {cfg.mesh_voxel} m, {views} views re-rendered", file=log)
+
+    write_mesh(os.path.join(run_dir, "mesh.ply"), model, cfg, run.scene, run.ids, est)
+    return rerender_views(model, cfg, run.scene, run.ids, est, shown, log)
+
+
+def add_metrics(run_dir, new):
+    """metrics.json of the run with the new keys added (or replaced) -> the whole dict."""
+    path = os.path.join(run_dir, "metrics.json")
+    metrics = {**read_json(path), **new}
+    dfslam.write_json(path, metrics)
+    return metrics
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run", help="the folder dfslam.py wrote (out/<scene name>)")
+    ap.add_argument("--device", help="where to render (default: the run's own)")
+    args = ap.parse_args(argv)
+    try:
+        run = open_scene(args.run)
+        model, est = open_map(args.run, args.device)
+        metrics = reconstruct(args.run, run, model, est)[0]
+    except dfslam.InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    add_metrics(args.run, metrics)
+    print(f"  depth L1 {metrics['depth_l1_cm']:.3f} cm, PSNR {metrics['psnr_db']:.3f} dB; "
+          f"mesh.ply and metrics.json in {args.run}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
