@@ -10,8 +10,8 @@ coefficient grid, for geometry and for appearance), the decoders, TSDF-to-weight
 depth and feature-integration colour rendering, the four losses, constant-velocity tracking,
 windowed keyframe mapping with joint pose refinement; what this reference adds, marked as ours
 where it comes: a Levenberg-Marquardt tracker beside the authors' Adam, a faster CPU lookup.
-Then what the command needs: the scene reader (one layout: data/prepare_*.py convert other datasets), the
-run's trajectories, metrics and map, and the command line.
+Then what the command needs: the scene reader (one layout: data/prepare_*.py convert other
+datasets), the run's trajectories, metrics and map, and the command line.
 Beside it in data/, reading a run's folder through this file's functions: the mesh and the
 re-rendered views (data/reconstruct.py), the figures of the method at work (data/figures.py),
 the evaluation against ground truth that runs both (data/evaluate.py), the benchmark.
@@ -2068,8 +2068,9 @@ def run(cfg, scene, out_dir, log=print):
 #
 # One flag a `Config` field, its comment as the help; `scene.json`'s `config` sets fields, flags
 # override that. `main` runs a scene and writes the metrics and the map, from which
-# `data/evaluate.py` reconstructs, evaluates and draws; bad input exits with status 2 and one line. The last cell runs `main` only when Python runs this file as a
-# program, not when a notebook kernel runs the cells.
+# `data/evaluate.py` reconstructs, evaluates and draws; bad input exits with status 2 and one
+# line. The last cell runs `main` only when Python runs this file as a program, not when a
+# notebook kernel runs the cells.
 
 
 # %%
@@ -2207,9 +2208,8 @@ def summary(m, name, out):
 
     lines = ["", speed, size]
     if "ate_rmse_cm" in m:
-        ate_line = (f"  {name}: ATE RMSE {m['ate_rmse_cm']:.3f} cm, the final trajectory "
-                    f"(traj_est.txt); as tracked (traj_tracked.txt) "
-                    f"{m['tracked_ate_rmse_cm']:.3f} cm")
+        ate_line = (f"  {name}: ATE RMSE {m['ate_rmse_cm']:.3f} cm (traj_est.txt, the final "
+                    f"trajectory); as tracked {m['tracked_ate_rmse_cm']:.3f} cm")
         lines.insert(1, ate_line)
     lines.append(f"  written to {out}/; the mesh, re-rendered views and figures: "
                  f"python data/evaluate.py {out}")

@@ -878,7 +878,8 @@ def test_depth_noise_weights_the_terms_measured_against_the_depth_only():
         *slow_sdf_terms(z, D, sdf, valid, tr, w.tolist()),
     ]
     assert np.allclose([t.item() for t in terms], expect, rtol=1e-5, atol=1e-12)
-    assert terms.colour == plain.colour and terms.free_space == plain.free_space
+    assert terms.colour == plain.colour
+    assert terms.free_space == plain.free_space
     assert terms.depth != pytest.approx(plain.depth.item(), rel=1e-3)  # it does weigh
 
 
@@ -1089,12 +1090,14 @@ def test_depth_noise_weighs_tracking_and_not_mapping(tiny_model, spy, tracker):
     colour, depth, T = tiny_frame(scene, 2)
     g = torch.Generator().manual_seed(0)
     dfslam.track(model, cfg, scene.K, colour, depth, T, g)
-    assert calls and all(c["noise"] == noise for c in calls)
+    assert calls
+    assert all(c["noise"] == noise for c in calls)
 
     calls.clear()
     kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
     dfslam.map_window(copy.deepcopy(model), cfg, scene.K, [kf, kf], g, iters=1, n_fixed=1)
-    assert calls and all(c["noise"] == (1.0, 0.0, 0.0) for c in calls)
+    assert calls
+    assert all(c["noise"] == (1.0, 0.0, 0.0) for c in calls)
 
 
 def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, spy):
@@ -1186,7 +1189,8 @@ def test_linearise_uses_the_rays_it_is_given_not_those_it_finds(tiny_model):
     half = torch.arange(200) < 100
     given = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, (half, half & found.geo))
     assert torch.equal(given.seen, half)
-    assert (given.per_ray()[~half] == 0).all() and (given.per_sample[~half] == 0).all()
+    assert (given.per_ray()[~half] == 0).all()
+    assert (given.per_sample[~half] == 0).all()
     colour_half = found.colour[half] * (200 / 100) ** 0.5  # a mean over half the rays
     torch.testing.assert_close(given.colour[half], colour_half)
 
@@ -1290,7 +1294,8 @@ def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map
     again = dfslam.linearise(model, lm, scene.K, *fixed, masks)
     assert again.residuals().square().sum().item() == pytest.approx(loss, rel=1e-4)
     for c in calls[1:]:  # the same pixels, samples and rays every step
-        assert torch.equal(c["uv"], first["uv"]) and torch.equal(c["z_vals"], first["z_vals"])
+        assert torch.equal(c["uv"], first["uv"])
+        assert torch.equal(c["z_vals"], first["z_vals"])
         assert all(torch.equal(a, b) for a, b in zip(c["masks"], masks))
 
     adam = dataclasses.replace(cfg, tracker="adam", track_iters=12)
@@ -1341,7 +1346,8 @@ def test_levenberg_marquardts_damping_starts_at_lm_damping_and_moves_tenfold(fra
     dampings = [c["damping"] for c in solves]
     assert dampings[0] == lm.lm_damping
     kept = [not torch.equal(a, b) for a, b in zip(poses, poses[1:])]
-    assert any(kept) and not all(kept)
+    assert any(kept)
+    assert not all(kept)
     for k in range(len(dampings) - 1):
         factor = 0.1 if kept[k] else 10.0
         assert dampings[k + 1] == pytest.approx(dampings[k] * factor, rel=1e-12), k
@@ -1709,7 +1715,8 @@ def test_mapping_adam_has_its_own_betas_and_a_rate_for_grids_decoders_and_each_p
         elif ids == decoders:
             rates["decoders"] = group["lr"]
         else:
-            assert len(group["params"]) == 1 and group["params"][0].shape == (2, 3)
+            assert len(group["params"]) == 1
+            assert group["params"][0].shape == (2, 3)
             rates.setdefault("poses", []).append(group["lr"])
     assert rates == {"grids": 0.011, "decoders": 0.0022, "poses": [0.0033, 0.0044]}
 
@@ -2236,7 +2243,8 @@ def test_an_estimated_bound_holds_the_first_camera_and_the_camera_must_be_strict
     T0 = np.eye(4)
     T0[:3, 3] = [0.3, -0.2, 0.1]
     bound = dfslam.estimate_bound(depth, K_SMALL, T0, margin=0.1)
-    assert (bound[:, 0] < T0[:3, 3]).all() and (T0[:3, 3] < bound[:, 1]).all()
+    assert (bound[:, 0] < T0[:3, 3]).all()
+    assert (T0[:3, 3] < bound[:, 1]).all()
     assert bound[2, 0] == pytest.approx(0.0)  # the camera's z 0.1, less the margin
 
     scene = dfslam.load_scene(TINY)
@@ -2281,7 +2289,8 @@ def test_slow_no_ground_truth_no_bound_and_a_frame_without_depth(tmp_path, capsy
     out = capsys.readouterr().out
     assert "accuracy and completion not scored" in out
     metrics = json.load(open(tmp_path / "o" / "metrics.json"))
-    assert "psnr_db" in metrics and "acc_cm" not in metrics
+    assert "psnr_db" in metrics
+    assert "acc_cm" not in metrics
     assert (tmp_path / "o" / "mesh.ply").exists()
     assert (tmp_path / "o" / "figures" / "ray.png").exists()
     assert not (tmp_path / "o" / "trajectory.png").exists()
@@ -2313,7 +2322,8 @@ def test_ate_rmse_is_the_root_of_the_mean_square_not_the_mean():
     off_cm = np.array([1, -1, -1, 1, 3, -3, -3, 3])
     est[:, 2] = off_cm / 100
     R, t = dfslam.align_rigid(est, gt)
-    assert np.allclose(R, np.eye(3)) and np.allclose(t, 0)  # nothing to align
+    assert np.allclose(R, np.eye(3))
+    assert np.allclose(t, 0)  # nothing to align
     m = dfslam.ate(est, gt)
     assert m["ate_rmse_cm"] == pytest.approx(math.sqrt(5))
     assert m["ate_mean_cm"] == pytest.approx(2.0)
@@ -2442,7 +2452,8 @@ def test_slow_what_a_run_wrote_survives_a_failed_evaluation(tmp_path, monkeypatc
     assert metrics["n_frames"] == 3
     assert "ate_rmse_cm" in metrics
     model, cfg, poses = dfslam.load_map(str(tmp_path / "map.pt"))  # the map is kept too
-    assert cfg.frames == 3 and cfg.map_iters_first == 10
+    assert cfg.frames == 3
+    assert cfg.map_iters_first == 10
     assert poses.shape == (3, 4, 4)
 
     monkeypatch.setattr(figures, "write_all", fail)
@@ -2450,7 +2461,8 @@ def test_slow_what_a_run_wrote_survives_a_failed_evaluation(tmp_path, monkeypatc
         evaluate.main([str(tmp_path)])
     kept = json.load(open(tmp_path / "metrics.json"))
     assert {**metrics, **kept} == kept  # the run's numbers, unchanged
-    assert "psnr_db" in kept and "acc_cm" in kept  # and those known before the crash
+    assert "psnr_db" in kept
+    assert "acc_cm" in kept  # and those known before the crash
 
 
 @pytest.mark.parametrize("args,message", [
@@ -2695,7 +2707,8 @@ def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippe
         return [o for o in cell.outputs if "image/png" in o.get("data", {})]
     code = [cell for cell in notebook.cells[:n_cells] if cell.cell_type == "code"]
     assert all(not images(cell) for cell in code)  # the file draws nothing
-    assert images(notebook.cells[-2]) and images(notebook.cells[-1])
+    assert images(notebook.cells[-2])
+    assert images(notebook.cells[-1])
     assert sorted(os.listdir(tmp_path / "out" / "nb" / "figures")) == [f"{n}.png" for n in FIGURES]
 
     # As HTML (nbconvert, as Jupyter shows it): the markdown becomes headings and text, and the
@@ -2705,7 +2718,8 @@ def test_slow_the_file_runs_all_cells_in_a_jupyter_kernel_then_the_readme_snippe
     assert html.count('class="jp-Cell jp-MarkdownCell') == n_cells - len(code)
     for k in range(1, 13):
         assert f"\\tag{{{k}}}" in html, k
-    assert "<h2" in html and "Sec. 3.1: dictionary factors" in html
+    assert "<h2" in html
+    assert "Sec. 3.1: dictionary factors" in html
 
 
 def test_a_long_runs_line_says_the_time_left():
@@ -2897,11 +2911,13 @@ def test_culling_reads_the_depth_at_the_projections_nearest_pixel():
     K = (10.0, 10.0, 0.0, 0.0)
     vertex = [2.6 * 2.0 / 10, 1.4 * 2.0 / 10, 2.0]
     verts = np.array([vertex] * 3)
-    used, kept = reconstruct.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
+    face = np.array([[0, 1, 2]])
+    views = [(np.eye(4), depth)]
+    used, kept = reconstruct.cull_unseen(verts, face, views, K, 0.06)
     assert len(kept) == 1
     depth[:, 3] = 0
     depth[:, 2] = 2.0  # now only the truncated pixel has depth: unseen
-    used, kept = reconstruct.cull_unseen(verts, np.array([[0, 1, 2]]), [(np.eye(4), depth)], K, 0.06)
+    used, kept = reconstruct.cull_unseen(verts, face, views, K, 0.06)
     assert len(kept) == 0
 
 
@@ -2995,7 +3011,8 @@ def test_mesh_vertex_colours_are_rounded_to_8_bits_not_truncated():
     sphere.color_decoder = Grey()
     bound = np.array([[-0.5, 0.5]] * 3)
     _, _, rgb = reconstruct.extract_mesh(sphere, bound, 0.1, 4096)
-    assert len(rgb) and (rgb == 128).all()
+    assert len(rgb)
+    assert (rgb == 128).all()
 
 
 def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
@@ -3026,7 +3043,9 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
     assert metrics["psnr_db"] == pytest.approx(20.0, abs=1e-4)
     assert metrics["depth_l1_cm"] == pytest.approx(2.0, abs=1e-4)
     assert list(pictures) == [1]  # the images of the view shown: input, rendering
-    assert np.allclose(pictures[1][0], 0.4) and np.allclose(pictures[1][1][10:], 0.5)
+    colour, rgb, _, _ = pictures[1]
+    assert np.allclose(colour, 0.4)
+    assert np.allclose(rgb[10:], 0.5)
 
     # Every eval_every-th view from the first on, each at its own estimated pose.
     rendered.clear()
@@ -3042,7 +3061,10 @@ def test_the_trajectory_picture_looks_down_the_cameras_up_axis():
     """A camera turning in place (fr1/rpy) moves more in height than along one floor axis: the
     top view still shows the floor's two axes, the ones other than the cameras' up."""
     t = np.linspace(0, 2 * np.pi, 30)
-    gt = np.stack([0.02 * np.cos(t), 0.2 * np.sin(t), 1.5 + 0.1 * np.sin(3 * t)], 1)  # z is up
+    x = 0.02 * np.cos(t)
+    y = 0.2 * np.sin(t)
+    z = 1.5 + 0.1 * np.sin(3 * t)  # z is up
+    gt = np.stack([x, y, z], 1)
     upright = np.tile(np.eye(4), (30, 1, 1))
     upright[:, :3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # looks along +y, image down is -z
     upright[:, :3, 3] = gt
@@ -3067,7 +3089,8 @@ def test_a_view_figure_shows_input_rendering_and_their_errors():
     shown = {ax.get_title(): ax.images[0] for ax in panels}
     assert len(shown) == 6
     error = shown["|colour error| (mean of R, G, B)"].get_array()
-    assert error[0, 0] == pytest.approx(0.5) and error[1, 1] == 0
+    assert error[0, 0] == pytest.approx(0.5)
+    assert error[1, 1] == 0
     depth_error = shown["|depth error| [cm]"]
     assert np.ma.getdata(depth_error.get_array())[0, 0] == pytest.approx(3.0)
     assert np.isnan(np.ma.getdata(depth_error.get_array())[5, 7])
@@ -3149,7 +3172,8 @@ def test_the_window_figure_shows_the_window_map_keyframe_chooses(tiny_model, spy
     w = figures.window_choice(cfg, scene.K, keyframes, [0, 4, 8, 12, 16],
                              torch.Generator().manual_seed(1))
     assert w.window == dfslam.select_window(torch.tensor(w.overlap), 4)
-    assert len(w.window) == 3 and w.window[-1] == 3  # 2 co-visible + the last keyframe
+    assert len(w.window) == 3
+    assert w.window[-1] == 3  # 2 co-visible + the last keyframe
 
     def keep(model, cfg, K, frames, gen, *, iters, n_fixed):
         return torch.stack([f.c2w for f in frames]), 0.0
@@ -3207,7 +3231,8 @@ def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
     g = figures.factor_slice(model, 2, 0.45, (verts, faces), pixels=40)
     assert g.axes == (0, 1)
     n_b, n_a = g.sdf.shape
-    assert n_a == 40 and n_b == round(40 * 2.8 / 3.4)
+    assert n_a == 40
+    assert n_b == round(40 * 2.8 / 3.4)
     assert np.allclose(g.feature, g.basis_fine * g.coeff)
     assert g.channels == (3, 17)  # the last channel of level 0 and of level 5
     half = 3.4 / 80  # half a pixel
@@ -3240,8 +3265,10 @@ def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
             f.write(dfslam.step_line(n, step, 0.5 * n) + "\n")
     columns = figures.read_steps(str(path))
     assert list(columns["frame"]) == [0, 1]
-    assert np.isnan(columns["track_loss"][0]) and columns["track_loss"][1] == 0.125
-    assert columns["map_loss"][0] == 0.25 and np.isnan(columns["map_loss"][1])
+    assert np.isnan(columns["track_loss"][0])
+    assert columns["track_loss"][1] == 0.125
+    assert columns["map_loss"][0] == 0.25
+    assert np.isnan(columns["map_loss"][1])
     assert list(columns["track_ms"]) == [0, 20]
     assert list(columns["map_ms"]) == [1500, 0]
     assert list(columns["dist_cm"]) == [0, 0.5]
@@ -3337,7 +3364,8 @@ def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped
     assert b.loss.shape == (1, 2)  # the start and one step
     t = figures.join_traces(a, b)
     assert t.starts == ("Adam, a", "Levenberg-Marquardt, a")
-    assert t.loss.shape == (2, 4) and np.isnan(t.loss[1, 2:]).all()
+    assert t.loss.shape == (2, 4)
+    assert np.isnan(t.loss[1, 2:]).all()
     np.testing.assert_array_equal(t.trans_cm[1, :2], b.trans_cm[0])
     fig = figures.draw_tracking(t, "t", {"Adam: 3": 3, "LM: 1": 1})
     lines = fig.axes[1].get_lines()
@@ -3447,8 +3475,8 @@ def test_the_glance_figures_aligned_curve_is_each_frames_error_after_the_ates_al
 def test_the_model_size_figures_dense_grid_has_the_geometrys_finest_cells(spy):
     scene = dfslam.load_scene(TINY)
     cfg = dfslam.as_config(scene.config)
-    calls = spy("model_sizes", lambda cfg, cell: (np.ones(2), np.ones(2), np.ones(2)),
-                module=figures)
+    ones = np.ones(2)
+    calls = spy("model_sizes", lambda cfg, cell: (ones, ones, ones), module=figures)
     spy("draw_model_sizes", lambda *args: "drawn", module=figures)
     figures.figure_of_model_size(cfg, scene.bound)
     finest = dfslam.SceneModel(cfg, scene.bound).geo
@@ -3490,11 +3518,13 @@ def test_the_ground_truths_section_is_drawn_on_the_slices_own_two_axes(tiny_mode
     g = figures.factor_slice(model, 1, 0.2, (verts, faces), pixels=30)  # a slice y = 0.2 m
     assert g.axes == (0, 2)
     expected = figures.mesh_section(verts, faces, 1, 0.2)[..., [0, 2]]
-    assert len(expected) > 50 and np.allclose(g.section, expected)
+    assert len(expected) > 50
+    assert np.allclose(g.section, expected)
     fig = figures.draw_factor_slice(g)
     segments = [c.get_segments() for ax in fig.axes for c in ax.collections
                 if c.get_label() == "ground-truth mesh"]
-    assert len(segments) == 1 and np.allclose(np.array(segments[0]), expected)
+    assert len(segments) == 1
+    assert np.allclose(np.array(segments[0]), expected)
 
 
 def text_past_the_edges(fig):
@@ -3528,7 +3558,9 @@ def test_every_figure_lays_itself_out_with_no_label_past_its_edges(tiny_model):
     drawn = {"view": figures.draw_view(colour, colour, depth, depth + 0.01, 0.06, frame=36)}
 
     steps = np.arange(19)
-    loss = np.stack([1.5 * 0.7 ** (steps / 18), 1.4 - 0.7 * steps / 18, *[np.nan * steps] * 2])
+    adam_cv = 1.5 * 0.7 ** (steps / 18)
+    adam_prev = 1.4 - 0.7 * steps / 18
+    loss = np.stack([adam_cv, adam_prev, *[np.nan * steps] * 2])
     loss[2:, :5] = [1.2, 0.9, 0.75, 0.72, 0.71]
     error = np.abs(rng.normal(3, 2, loss.shape)) * np.isfinite(loss)
     t = figures.TrackTrace(
@@ -3647,13 +3679,15 @@ def test_a_scene_without_a_ground_truth_mesh_or_poses_is_not_scored_and_says_why
     scene = copy_tiny(tmp_path / "scene", 3)
     run = reconstruct.open_scene(str(fake_run(tmp_path, scene)))
     gt, why = evaluate.ground_truth(run)
-    assert gt is None and "no mesh_gt.ply (give one with --gt-mesh)" in why
+    assert gt is None
+    assert "no mesh_gt.ply (give one with --gt-mesh)" in why
 
     shutil.copy(os.path.join(TINY, "mesh_gt.ply"), scene / "mesh_gt.ply")
     (scene / "traj.txt").unlink()
     run = reconstruct.open_scene(str(tmp_path / "run"))
     gt, why = evaluate.ground_truth(run)
-    assert gt is None and "ground-truth pose" in why
+    assert gt is None
+    assert "ground-truth pose" in why
     with pytest.raises(dfslam.InputError, match="no ground-truth pose for every frame"):
         evaluate.ground_truth(run, str(scene / "mesh_gt.ply"))
 
@@ -3661,7 +3695,9 @@ def test_a_scene_without_a_ground_truth_mesh_or_poses_is_not_scored_and_says_why
 def test_the_mesh_of_a_map_without_surface_is_bad_input(tmp_path):
     scene = copy_tiny(tmp_path / "scene", 3)
     run_dir = fake_run(tmp_path, scene)
-    reconstruct.write_ply(run_dir / "mesh.ply", np.zeros((0, 3)), np.zeros((0, 3), int))
+    no_verts = np.zeros((0, 3))
+    no_faces = np.zeros((0, 3), int)
+    reconstruct.write_ply(run_dir / "mesh.ply", no_verts, no_faces)
     with pytest.raises(dfslam.InputError, match="no faces"):
         evaluate.mesh_scores(str(run_dir), dfslam.Config(), None)
 
@@ -3933,11 +3969,15 @@ def test_tum_bound_from_every_frame_at_the_ground_truth_poses(tmp_path, capsys):
         c2w = torch.tensor(c2w, dtype=torch.float32).expand(len(u), 4, 4)
         rays_o, rays_d = dfslam.pixel_rays(uv, tiny.K, c2w)
         surface.append((rays_o + torch.tensor(depth[v, u])[:, None] * rays_d).numpy())
-        assert (bound[:, 0] < rays_o[0].numpy()).all() and (rays_o[0].numpy() < bound[:, 1]).all()
+        assert (bound[:, 0] < rays_o[0].numpy()).all()
+        assert (rays_o[0].numpy() < bound[:, 1]).all()
     surface = np.concatenate(surface)
-    inside = ((surface > bound[:, 0] - 0.1) & (surface < bound[:, 1] + 0.1)).all(1)
+    over_lo = surface > bound[:, 0] - 0.1
+    under_hi = surface < bound[:, 1] + 0.1
+    inside = (over_lo & under_hi).all(1)
     assert inside.mean() > 0.998  # every 8th pixel's percentiles stand for all pixels
-    assert (bound[:, 0] >= given[:, 0] - 0.11).all() and (bound[:, 1] <= given[:, 1] + 0.11).all()
+    assert (bound[:, 0] >= given[:, 0] - 0.11).all()
+    assert (bound[:, 1] <= given[:, 1] + 0.11).all()
     assert (np.round(bound * 100) == bound * 100).all()  # to the cm
 
     (tmp_path / "rec" / "groundtruth.txt").unlink()
@@ -3982,7 +4022,9 @@ def test_progress_into_a_log_is_a_line_each_tenth_and_on_a_terminal_one_line_rew
     for k in range(25):
         layout.progress(k, 25, out=screen)
     text = screen.getvalue()
-    assert text.count("\r") == 25 and text.count("\n") == 1 and text.endswith("25 of 25\n")
+    assert text.count("\r") == 25
+    assert text.count("\n") == 1
+    assert text.endswith("25 of 25\n")
 
 
 def test_tum_depth_scale_a_flag_over_scene_json_over_tums_and_the_bound_uses_it(tmp_path):
@@ -4086,7 +4128,8 @@ def test_real_fr1_rpy_camera_depth_holes_and_settings(fr1_rpy):
     _, depth = dfslam.read_frame(scene, 0)
     holes = (depth == 0).float().mean().item()
     assert 0.15 < holes < 0.25  # a real Kinect frame: a fifth of its pixels measure nothing
-    assert 0.4 < depth[depth > 0].min() and depth.max() < 5.3  # metres
+    assert 0.4 < depth[depth > 0].min()
+    assert depth.max() < 5.3  # metres
 
     bound = np.array(scene.bound)  # from the three frames' depth at the ground-truth poses
     for pose in scene.poses:
@@ -4108,8 +4151,10 @@ def test_real_fr1_rpy_undistortion_matches_scipys_bilinear_within_a_grey_level(f
     ], -1)
     written = iio.imread(fr1_rpy / "results" / "frame000000.png")
     assert np.abs(written.astype(int) - np.round(slow)).max() <= 1
-    shift = np.hypot(rows - np.mgrid[:480, :640][0], cols - np.mgrid[:480, :640][1])
-    assert shift[0, 0] > 5 and shift[240, 320] < 0.5  # pixels: the corner moves, the middle not
+    grid_rows, grid_cols = np.mgrid[:480, :640]
+    shift = np.hypot(rows - grid_rows, cols - grid_cols)
+    assert shift[0, 0] > 5
+    assert shift[240, 320] < 0.5  # pixels: the corner moves, the middle not
     corner = np.abs(written[:60, :80].astype(int) - raw[:60, :80]).mean()
     assert corner > 5  # grey levels: the written corner is not the raw one
 

@@ -25,7 +25,8 @@ import torch
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
 import reconstruct  # noqa: E402  (beside this file: the run's folder, the PLY reader)
 
@@ -103,10 +104,12 @@ def draw_trajectory(est_t, gt_t, up):
     fig = Figure(figsize=(6, 5.4), layout="constrained")
     ax = fig.subplots()
 
-    ax.plot(gt_t[:, a], gt_t[:, b], color="0.15", lw=1.5, label="ground truth")
-    ax.plot(aligned[:, a], aligned[:, b], color="tab:orange", lw=1.5,
+    truth = gt_t[:, [a, b]]  # (N, 2) on the floor
+    estimate = aligned[:, [a, b]]
+    ax.plot(*truth.T, color="0.15", lw=1.5, label="ground truth")
+    ax.plot(*estimate.T, color="tab:orange", lw=1.5,
             label="estimate, aligned (rotation + translation)")
-    ax.plot(gt_t[0, a], gt_t[0, b], "o", color="0.15", label="first frame")
+    ax.plot(*truth[0], "o", color="0.15", label="first frame")
 
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel(f"{'xyz'[a]} [m]")
@@ -140,7 +143,8 @@ def view_points(depth, c2w, K):
     cols = torch.arange(W, device=depth.device)
     v, u = torch.meshgrid(rows, cols, indexing="ij")
     uv = torch.stack([u, v], -1).reshape(-1, 2).float()  # (H W, 2)
-    rays_o, rays_d = dfslam.pixel_rays(uv, K, c2w.expand(len(uv), 4, 4))
+    cameras = c2w.expand(len(uv), 4, 4)
+    rays_o, rays_d = dfslam.pixel_rays(uv, K, cameras)
     points = rays_o + depth.reshape(-1, 1) * rays_d  # (H W, 3)
     return points.reshape(H, W, 3)
 
@@ -429,10 +433,11 @@ def ray_profile(model, cfg, K, depth, c2w, pixel, gen):
 # %%
 def shade_bands(ax, r):
     """The truncation region D +- tr and its centre band, and the measured and rendered depth."""
-    ax.axvspan(r.depth_m - r.tr, r.depth_m + r.tr, color="tab:orange", alpha=0.15)
+    D = r.depth_m
+    ax.axvspan(D - r.tr, D + r.tr, color="tab:orange", alpha=0.15)
     band = r.centre_band * r.tr
-    ax.axvspan(r.depth_m - band, r.depth_m + band, color="tab:red", alpha=0.2)
-    ax.axvline(r.depth_m, color="black", ls="--", lw=1, label="D, measured")
+    ax.axvspan(D - band, D + band, color="tab:red", alpha=0.2)
+    ax.axvline(D, color="black", ls="--", lw=1, label="D, measured")
     ax.axvline(r.depth, color="tab:green", lw=1, label=r"$\sum_i w_i z_i$, Eq. (4)")
 
 
@@ -567,14 +572,17 @@ def join_traces(a, b):
     width = max(a.loss.shape[1], b.loss.shape[1])
 
     def padded(x):
-        shape = (x.shape[0], width - x.shape[1], *x.shape[2:])
+        missing = width - x.shape[1]
+        shape = (x.shape[0], missing, *x.shape[2:])
         return np.concatenate([x, np.full(shape, np.nan)], 1)
 
     arrays = {}
     for name in ("loss", "trans_cm", "rot_deg", "poses"):
-        arrays[name] = np.concatenate([padded(getattr(a, name)), padded(getattr(b, name))])
-    return TrackTrace(starts=a.starts + b.starts, kept=np.concatenate([a.kept, b.kept]),
-                      **arrays)
+        rows = [padded(getattr(a, name)), padded(getattr(b, name))]
+        arrays[name] = np.concatenate(rows)
+    starts = a.starts + b.starts
+    kept = np.concatenate([a.kept, b.kept])
+    return TrackTrace(starts=starts, kept=kept, **arrays)
 
 
 # %%
@@ -622,7 +630,8 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
         return None
 
     dev = next(model.parameters()).device
-    frame = [t.to(dev) for t in dfslam.read_frame(scene, ids[n])]
+    frame = dfslam.read_frame(scene, ids[n])
+    frame = [t.to(dev) for t in frame]
     previous = torch.tensor(est[n - 1], dtype=torch.float32, device=dev)
     before = torch.tensor(est[n - 2], dtype=torch.float32, device=dev)
     if dfslam.untracked(model.geo.bound, cfg, scene.K, frame[1], previous):
@@ -634,8 +643,10 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
     }
 
     truth = None
-    if scene.poses is not None and np.isfinite(scene.poses[ids[n]]).all():
+    if scene.poses is not None:
         truth = scene.poses[ids[n]]
+    if truth is not None and not np.isfinite(truth).all():
+        truth = None  # no ground truth for this frame
 
     traces = []
     budgets = {}
@@ -644,8 +655,9 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
         budget = dfslam.track_iters(c, n)
         iters = budget + budget // 2  # past the budget: does either start still improve?
         named = {f"{name}, from {k}": T for k, T in starts.items()}
-        traces.append(tracking_trace(model, c, scene.K, frame, named, truth, iters=iters,
-                                     seed=cfg.seed))
+        trace = tracking_trace(model, c, scene.K, frame, named, truth, iters=iters,
+                               seed=cfg.seed)
+        traces.append(trace)
         # Adam's last iteration moves a pose it never evaluates; LM evaluates each step.
         steps = budget - 1 if tracker == "adam" else budget
         budgets[f"{name}: the budget's {steps} steps"] = steps
@@ -684,7 +696,8 @@ class WindowChoice(NamedTuple):
 def window_choice(cfg, K, keyframes, frames, gen):
     """The window map_keyframe chooses for keyframes[-1] among the earlier ones (frame numbers
     `frames`), as choose_window measures it -> WindowChoice."""
-    overlap, window = dfslam.choose_window(cfg, K, keyframes[:-1], keyframes[-1], gen)
+    earlier = keyframes[:-1]
+    overlap, window = dfslam.choose_window(cfg, K, earlier, keyframes[-1], gen)
     poses = torch.stack([kf.c2w for kf in keyframes]).cpu().numpy()  # (B + 1, 4, 4)
     return WindowChoice(
         frames=np.asarray(frames),
@@ -775,7 +788,8 @@ def figure_of_window(cfg, scene, ids, est, steps):
 
     keyframes = read_keyframes(scene, ids, est, mapped)
     gen = torch.Generator().manual_seed(cfg.seed)
-    w = window_choice(cfg, scene.K, keyframes, [ids[n] for n in mapped], gen)
+    numbers = [ids[n] for n in mapped]  # the keyframes' frame numbers
+    w = window_choice(cfg, scene.K, keyframes, numbers, gen)
     return draw_window(w, up_axis(est), cfg.map_window)
 
 
@@ -806,7 +820,8 @@ def draw_glance(steps, aligned_cm):
     track.set_ylabel("tracking loss, Eq. (11)")
 
     mapped = ~np.isnan(steps["map_loss"])
-    mapping.plot(frame[mapped], steps["map_loss"][mapped], "o-", ms=3, color="tab:purple")
+    map_loss = steps["map_loss"][mapped]
+    mapping.plot(frame[mapped], map_loss, "o-", ms=3, color="tab:purple")
     mapping.set_ylabel("mapping loss, Eq. (11)")
     mapping.set_xlabel("frame")
 
@@ -827,7 +842,8 @@ def figure_of_glance(scene, ids, est, steps):
         gt = scene.poses[ids]
         ok = np.isfinite(gt).all((1, 2))
         errors = np.full(len(est), np.nan)  # (N,) cm
-        errors[ok] = dfslam.aligned_errors(est[ok, :3, 3], gt[ok, :3, 3])
+        centres = est[ok, :3, 3]  # (N', 3)
+        errors[ok] = dfslam.aligned_errors(centres, gt[ok, :3, 3])
     return draw_glance(steps, errors)
 
 
@@ -847,7 +863,8 @@ def model_sizes(cfg, cell, sides=(1, 2, 5, 10, 20, 40)):
         model = dfslam.SceneModel(cfg, [[0, side]] * 3)
         ours.append(sum(p.numel() for p in model.parameters()))
     dense = [sum(cfg.basis_dims) * (side / cell) ** 3 for side in sides]
-    return np.array(sides, float), np.array(ours, float), np.array(dense)
+    sides = np.array(sides, float)
+    return sides, np.array(ours, float), np.array(dense)
 
 
 def draw_model_sizes(sides, ours, dense, cell_cm):
@@ -870,7 +887,8 @@ def draw_model_sizes(sides, ours, dense, cell_cm):
 
 def figure_of_model_size(cfg, bound):
     """Fig. 7 against a dense grid with this map's finest geometry cells (M / scene_reso_g)."""
-    cell = np.ptp(np.asarray(bound, dtype=float), 1).max() / cfg.scene_reso_g  # metres
+    extent = np.ptp(np.asarray(bound, dtype=float), 1)  # (3,) metres
+    cell = extent.max() / cfg.scene_reso_g  # metres
     return draw_model_sizes(*model_sizes(cfg, cell), 100 * cell)
 
 

@@ -25,7 +25,8 @@ import numpy as np
 import torch
 from skimage import measure
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
 from scene_layout import progress  # noqa: E402  (beside this file)
 
@@ -113,14 +114,16 @@ def extract_mesh(model, bound, voxel, chunk):
             colours = np.zeros((0, 3), np.uint8)
             return verts, faces, colours
 
-        verts, faces = measure.marching_cubes(sdf, 0.0, spacing=(voxel,) * 3)[:2]  # outward
+        spacing = (voxel,) * 3
+        verts, faces = measure.marching_cubes(sdf, 0.0, spacing=spacing)[:2]  # outward
         verts += [a[0].item() for a in axes]
         rgb = []
         for p in torch.from_numpy(verts).float().split(chunk):
             f_a = model.app(p.to(dev))
             rgb.append(model.color_decoder(f_a).cpu())
         rgb = torch.cat(rgb)  # (V, 3)
-    return verts, faces, (rgb.numpy() * 255).round().astype(np.uint8)
+    colours = (rgb.numpy() * 255).round().astype(np.uint8)
+    return verts, faces, colours
 
 
 def cull_unseen(verts, faces, views, K, tr):
@@ -136,14 +139,16 @@ def cull_unseen(verts, faces, views, K, tr):
         u = np.round(fx * p[:, 0] / z + cx)
         v = np.round(fy * p[:, 1] / z + cy)
         in_front = p[:, 2] > 0
-        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        ok = in_front & inside
+        inside_u = (u >= 0) & (u < W)
+        inside_v = (v >= 0) & (v < H)
+        ok = in_front & inside_u & inside_v
         rows = v.clip(0, H - 1).astype(int)
         cols = u.clip(0, W - 1).astype(int)
         d = np.where(ok, depth[rows, cols], 0)  # (V,) the depth measured there
         seen |= ok & (d > 0) & (d + tr >= p[:, 2])
 
-    used, remap = np.unique(faces[seen[faces].any(1)], return_inverse=True)
+    kept = faces[seen[faces].any(1)]  # (F', 3) a vertex seen
+    used, remap = np.unique(kept, return_inverse=True)
     return used, remap.reshape(-1, 3)
 
 
@@ -159,7 +164,8 @@ def write_ply(path, verts, faces, colours=None):
     v["xyz"] = verts
     if colours is not None:
         v["rgb"] = colours
-    f = np.zeros(len(faces), [("n", "u1"), ("idx", "<i4", 3)])
+    face_fields = [("n", "u1"), ("idx", "<i4", 3)]
+    f = np.zeros(len(faces), face_fields)
     f["n"] = 3
     f["idx"] = faces
 
@@ -199,24 +205,30 @@ def read_ply(path):
             head, _, body = fh.read().partition(b"end_header\n")
     except OSError as e:
         raise dfslam.InputError(f"{path}: {e.strerror}") from None
-    words = [line.split() for line in head.decode("ascii", "replace").splitlines()]
+    text = head.decode("ascii", "replace")
+    words = [line.split() for line in text.splitlines()]
     need(["format", "binary_little_endian", "1.0"] in words,
          f"{path}: not a binary little-endian PLY (MeshLab can convert it)")
     try:
-        counts = {w[1]: int(w[2]) for w in words if w[:1] == ["element"]}
+        elements = [w for w in words if w[:1] == ["element"]]
+        counts = {w[1]: int(w[2]) for w in elements}
         props = [w[1:] for w in words if w[:1] == ["property"]]
         vertex_type = [(name, ply_dtype(kind)) for kind, name in props[:-1]]
         count_type, index_type = props[-1][1], props[-1][2]  # 'list uchar int vertex_indices'
-        face_type = [("n", ply_dtype(count_type)), ("i", ply_dtype(index_type), 3)]
+        count = ("n", ply_dtype(count_type))
+        indices = ("i", ply_dtype(index_type), 3)
+        face_type = [count, indices]
         v = np.frombuffer(body, vertex_type, counts["vertex"])
         f = np.frombuffer(body, face_type, counts["face"], v.nbytes)["i"]
     except (KeyError, IndexError, TypeError, ValueError) as e:
         raise dfslam.InputError(f"{path}: not a triangle mesh this reader knows ({e})") from None
 
-    verts = np.stack([v[c] for c in "xyz"], 1).astype(float)
+    xyz = [v[c] for c in "xyz"]
+    verts = np.stack(xyz, 1).astype(float)
     colours = None
     if "red" in v.dtype.names:
-        colours = np.stack([v[c] for c in ("red", "green", "blue")], 1)
+        rgb = [v[c] for c in ("red", "green", "blue")]
+        colours = np.stack(rgb, 1)
     return verts, f.astype(np.int64), colours
 
 
@@ -236,7 +248,8 @@ def render_image(model, cfg, K, c2w, depth, gen):
     d_hat = torch.zeros_like(depth)
 
     with torch.no_grad():
-        for k in torch.arange(len(u), device=depth.device).split(cfg.render_chunk):
+        pixels = torch.arange(len(u), device=depth.device)
+        for k in pixels.split(cfg.render_chunk):
             uv = torch.stack([u[k], v[k]], -1)  # (R, 2)
             c2w_k = c2w.expand(len(k), 4, 4)
             rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, c2w_k)
@@ -286,7 +299,8 @@ def rerender_views(model, cfg, scene, ids, est, shown=(), log=None):
     psnr = []
     pictures = {}
     for k, n in enumerate(evals):
-        colour, depth = (t.to(dev) for t in dfslam.read_frame(scene, ids[n]))
+        frame = dfslam.read_frame(scene, ids[n])
+        colour, depth = (t.to(dev) for t in frame)
         c2w = torch.tensor(est[n]).float().to(dev)
         rgb_hat, d_hat = render_image(model, cfg, scene.K, c2w, depth, gen)
         scores = view_scores(colour, depth, rgb_hat, d_hat)
@@ -294,18 +308,22 @@ def rerender_views(model, cfg, scene, ids, est, shown=(), log=None):
         psnr.append(scores[1])
 
         if n in shown:
-            images = [t.cpu().numpy() for t in (colour, rgb_hat, depth, d_hat)]
-            pictures[ids[n]] = images
+            images = (colour, rgb_hat, depth, d_hat)
+            pictures[ids[n]] = [t.cpu().numpy() for t in images]
         progress(k, len(evals), "re-rendered", log)
 
-    metrics = {"depth_l1_cm": float(np.mean(l1)), "psnr_db": float(np.mean(psnr))}
+    metrics = {
+        "depth_l1_cm": float(np.mean(l1)),
+        "psnr_db": float(np.mean(psnr)),
+    }
     return metrics, pictures
 
 
 def shown_views(cfg, n_frames):
     """The n_pictures positions, evenly among the re-rendered ones, that get a picture."""
     evals = list(range(0, n_frames, cfg.eval_every))
-    picks = np.linspace(0, len(evals) - 1, cfg.n_pictures).round().astype(int)
+    spread = np.linspace(0, len(evals) - 1, cfg.n_pictures)
+    picks = spread.round().astype(int)
     return {evals[k] for k in picks}
 
 
@@ -317,7 +335,8 @@ def reconstruct(run_dir, run, model, est, shown=(), log=None):
     views = len(range(0, len(est), cfg.eval_every))
     print(f"{run_dir}: the mesh at {cfg.mesh_voxel} m, {views} views re-rendered", file=log)
 
-    write_mesh(os.path.join(run_dir, "mesh.ply"), model, cfg, run.scene, run.ids, est)
+    path = os.path.join(run_dir, "mesh.ply")
+    write_mesh(path, model, cfg, run.scene, run.ids, est)
     return rerender_views(model, cfg, run.scene, run.ids, est, shown, log)
 
 
