@@ -117,7 +117,7 @@ class Config:
     coeff_init_a: float = 1.0  # authors: constant initial appearance coefficients
     geo_hidden: int = 64  # paper: one hidden layer of 64; 0 = the authors' linear 18 -> 1
     color_hidden: int = 128  # paper: "two-layer, 128 channels": 18 -> 128 -> 3 (authors')
-    shared_grids: bool = False  # ablation (paper Table 6): one grid set (geometry's) for both
+    shared_grids: bool = False  # ablation (paper Tables 6-8): one grid set (geometry's) for both
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
     tr: float = 0.06  # paper: truncation distance (m); the decoder's SDF is in units of tr
     beta: float = 10.0  # paper: sharpness of the TSDF-to-opacity map (Sec. 3.1)
@@ -126,7 +126,7 @@ class Config:
     strat_far: float = 1.2  # authors: stratified samples end at 1.2 x measured depth
     surf_halfwidth: float = 1.5  # authors: surface samples span D +- 1.5 tr
     detach_color_weights: bool = True  # authors (Replica): colour loss does not move geometry
-    volume_rendering: bool = False  # ablation (Table 8): decode each sample, then composite
+    volume_rendering: bool = False  # ablation (paper Fig. 8): decode each sample, then composite
     # -- losses (Sec. 3.3)
     track_weights: Losses = Losses(5.0, 0.1, 10.0, 5000.0, 50.0)  # authors' tracker (Replica)
     map_weights: Losses = Losses(5.0, 0.1, 5.0, 2000.0, 10.0)  # authors' mapper (Replica)
@@ -146,7 +146,7 @@ class Config:
     lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~2 Adam iterations' time
     lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a rejected step, /10 kept
     lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
-    lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (trust region)
+    lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (a fixed cap)
     lm_max_rot: float = 0.0873  # ours: and to turn 0.0873 rad = 5 degrees
     lm_keep_seen: float = 0.9  # ours: a step must keep this share of the start's seen rays in bound
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)
@@ -368,10 +368,11 @@ def dct_atoms(channels, reso):
 # %% [markdown]
 # ### Tiling: what keeps the model's size fixed
 #
-# The paper does not describe this step: it is the authors' code, taken from Factor Fields (the
-# paper cites it for the resolutions only). A basis level is not stretched over the room; it is
-# tiled. Level $l$ repeats every $p_l$ metres, and a point reads it at its position inside its
-# tile, counted from $x_{min}$, the bound's lower corner (its smallest x, y and z):
+# The paper does not describe this step: it is the authors' code, taken from Factor Fields (which
+# the paper cites, with TensoRF, as the inspiration for its dictionary factors). A basis level is
+# not stretched over the room; it is tiled. Level $l$ repeats every $p_l$ metres, and a point
+# reads it at its position inside its tile, counted from $x_{min}$, the bound's lower corner (its
+# smallest x, y and z):
 #
 # $$
 # b^l(x) = B^l\left(\frac{(x - x_{min}) \;\mathrm{mod}\; p_l}{p_l}\right)
@@ -379,10 +380,12 @@ def dct_atoms(channels, reso):
 #
 # so the basis grids hold a dictionary of local patterns, reused in every tile, and what differs
 # from place to place is carried by the coefficient grid, whose cells cover the bound once. The
-# number of parameters therefore does not depend on the size of the scene (the paper's Fig. 7): a
-# larger bound makes the tiles repeat more often and the coefficient cells larger, and adds no
-# parameter. The finest geometry level has about $M / 384$ metres a cell, $M$ the bound's largest
-# extent ($M / 768$ for appearance).
+# number of parameters therefore does not depend on the size of the scene (the paper's Fig. 7),
+# and the price is resolution. The periods are set from $M$, the bound's largest extent: a larger
+# bound makes every tile and every cell larger in proportion, each level repeats the same number
+# of times across it, and the finest geometry level keeps about $M / 384$ metres a cell ($M / 768$
+# for appearance): 1 cm across a 3.8 m room, 10 cm across a 40 m cube. The model's size stays fixed
+# because its resolution falls as the scene grows.
 
 
 # %%
@@ -582,12 +585,15 @@ def render_depth(weights, z_vals):
 #
 # Volume rendering decodes a colour at each of a ray's $N$ samples and blends the colours; DF-SLAM
 # blends the samples' appearance features with the same weights and decodes once a ray, $N$ times
-# fewer runs of the colour decoder. The two agree only when $\mathrm{MLP}_a$ is linear, without
-# its GELU and without its output sigmoid (a test shows it); the real decoder has both, so they
-# differ. The paper's Fig. 8 shows the integrated feature rendering colour as well, 60 % faster
-# (its Tables 6-8 give the ablation's mapping and tracking); `--volume-rendering true` runs the
-# other. As in the authors' code, the colour loss does not reach the weights ($w$ is detached in
-# Eq. (5)), so colour cannot bend the geometry.
+# fewer runs of the colour decoder. The two agree only when $\mathrm{MLP}_a$ is linear and adds
+# nothing of its own: without its GELU, its output sigmoid and its first layer's bias, since with
+# $\sum_i w_i < 1$ volume rendering keeps only $\sum_i w_i$ of that bias and feature integration
+# all of it, a gap of $(1 - \sum_i w_i) W_2 b_1$ (a test shows both, on bias-free decoders). The
+# real decoder has all three, so they differ. The paper's Fig. 8 shows the integrated feature
+# rendering colour as well, 60 % faster (its Table 6 gives the ablation's reconstruction, Tables
+# 7-8 its tracking); `--volume-rendering true` runs the other. As in the authors' code, the
+# colour loss does not reach the weights ($w$ is detached in Eq. (5)), so colour cannot bend the
+# geometry.
 
 
 # %%
@@ -781,11 +787,13 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
 # square of the depth: for the Kinect, $\sigma_z \approx 1.2\,\mathrm{mm} + 1.9\,\mathrm{mm}
 # \cdot (z/\mathrm{m} - 0.4)^2$ (Nguyen et al., 3DIMPVT 2012), 1.9 mm at 1 m and 14 mm at 3 m.
 # With `depth_noise` = $(a, b, c)$ for $\sigma = a + b\,(D - c)^2$, the tracker's terms measured
-# against the depth, Eq. (8) and (10), become weighted means: ray $r$ weighs
-# $w_r \propto 1/\sigma(D(r))^2$, scaled to mean 1 over the rays those terms see, so that the
-# $\lambda$ keep their meaning. A view across a room then leans on its few near points, which pin
-# where the camera is; far ones mostly say where it looks. The default $b = 0$ weighs every ray
-# alike (the paper); the TUM converter writes the Kinect's.
+# against the depth, Eq. (8) and (10), are weighted: ray $r$ weighs $w_r \propto 1/\sigma(D(r))^2$,
+# scaled to mean 1 over the rays the depth term sees, so that the $\lambda$ keep their meaning.
+# These are the maximum-likelihood weights under the sensor's noise: a residual of standard
+# deviation $\sigma$ counts as $(r / \sigma)^2$, so a reading at 3 m counts about 55 times less than
+# one at 1 m. Eq. (8) is then an exact weighted mean; the SDF bands are not quite, since their
+# weights have mean 1 over the depth term's rays, not over each band's own. The default $b = 0$
+# weighs every ray alike (the paper); the TUM converter writes the Kinect's.
 
 
 # %%
@@ -947,7 +955,9 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 # $$
 #
 # With $\mu \to 0$ it is Gauss-Newton's step; a step that raises the loss is refused and $\mu$
-# grows tenfold (towards a short gradient step), a kept one shrinks it tenfold. It has no learning
+# grows tenfold, a kept one shrinks it tenfold. Large $\mu$ tends to a short step along the
+# gradient scaled by $\mathrm{diag}(J^\top J)^{-1}$ (Marquardt's scaling), not along the gradient
+# itself. It has no learning
 # rate: its steps are as long as the loss says, where Adam's are about its rate whatever the
 # gradient. On the harder synthetic rooms its 3 steps track better than the authors' Adam at 10
 # iterations (those rooms' setting; `Config`'s `track_iters` is the paper's 8), in less time.
@@ -962,9 +972,10 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 # residual to the pose through the geometry runs through the samples' SDF $s_i$, each moved by
 # its own copy alone, so one pass through the geometry grids gives every $\partial s_i /
 # \partial \xi$, and the depth and SDF rows are their (cheap) derivatives by $s_i$ times those.
-# Colour's three rows take a pass each through the appearance grids: four passes in all (a test
-# counts them). With the colour weights detached (the authors'), colour's rows see the features
-# only, as Adam's gradient does.
+# Colour's three rows take a pass each through the appearance grids. `jacobian` so makes nine
+# `autograd.grad` calls: four through the grids (geometry once, appearance once a colour) and
+# five cheap ones, from residuals to the samples' SDF only (a test counts them). With the colour
+# weights detached (the authors'), colour's rows see the features only, as Adam's gradient does.
 # The depth-noise weights (`depth_noise`, Eq. (11)'s cell) scale a ray's depth and SDF rows; they
 # depend on the measured depth and the rays seen only, so they too stay fixed for the frame.
 #
@@ -973,9 +984,11 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
 #   each term sees, the depth outliers and the counts that scale every residual, all at the start
 #   pose. Recomputed at each trial pose, a step that carried rays out of the bound or into the
 #   outliers would drop their residuals, and "lower" the loss by seeing less.
-# - **A trust region.** A step is shortened, as a whole, to move at most `lm_max_trans` (5 cm) and
-#   turn at most `lm_max_rot` (5°); and it is refused if fewer than `lm_keep_seen` (90 %) of the
-#   start's seen rays still meet the surface inside the bound.
+# - **A cap on the step.** A step is shortened, as a whole, to move at most `lm_max_trans` (5 cm)
+#   and turn at most `lm_max_rot` (5°): a fixed cap, not an adaptive trust region (no radius grows
+#   or shrinks with the ratio of actual to predicted decrease; the damping does that work). A step
+#   is refused if fewer than `lm_keep_seen` (90 %) of the start's seen rays still meet the surface
+#   inside the bound.
 # - **No solve that cannot succeed.** A column of zeros in $J$ (a direction nothing depends on)
 #   gets a floor on its damping and no motion; a system with no solution refuses the step.
 # - **A frame that sees nothing of the map** (no measured surface point inside the bound) is not
@@ -1126,8 +1139,8 @@ def lm_step(J, r, damping):
 
 def shortened(delta, max_trans, max_rot):
     """The step delta (6,) = (rho, phi), scaled down as a whole until it moves at most max_trans
-    (m) and turns at most max_rot (rad): a trust region, so no step leaps where the map was
-    never fitted."""
+    (m) and turns at most max_rot (rad): a fixed cap, so no step leaps where the map was never
+    fitted."""
     lengths = torch.stack([delta[:3].norm() / max_trans, delta[3:].norm() / max_rot])
     return delta / lengths.max().clamp(min=1)
 
@@ -1155,8 +1168,8 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
     The loss stays one function of the pose for the whole frame: the rays its terms see, the
     depth outliers and so every residual's scale are fixed at the start pose. A step is kept
     only if it lowers that loss and keeps lm_keep_seen of those rays' surface points inside
-    the bound (a step may not win by looking away from the map); it is shortened to the trust
-    region (lm_max_trans, lm_max_rot) first, and refused when it cannot be solved."""
+    the bound (a step may not win by looking away from the map); it is shortened to the cap
+    (lm_max_trans, lm_max_rot) first, and refused when it cannot be solved."""
     H, W = depth.shape
     e = cfg.track_edge // cfg.downscale
     frac = (depth[e:H - e, e:W - e] > 0).float().mean().item()
@@ -1202,7 +1215,7 @@ def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
                 loss = loss_new
                 J = None
                 damping = damping / 10
-            else:  # refused: towards a short gradient step
+            else:  # refused: towards a short, scaled gradient step
                 damping = damping * 10
             yield T, loss
 

@@ -17,6 +17,7 @@ import os
 import re
 import shutil
 import sys
+import time
 import types
 
 import imageio.v3 as iio
@@ -1403,6 +1404,93 @@ def test_a_step_past_the_trust_region_is_shortened_as_a_whole():
     assert dfslam.shortened(turn, 0.05, 0.0873)[3:].norm().item() == pytest.approx(0.0873)
 
 
+def displaced_start(gt):
+    """frame 0's true pose moved 1.5 cm and 1.2 degrees: where the LM tests start."""
+    xi = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01])
+    return gt @ dfslam.se3_exp(xi)
+
+
+def test_a_trials_rays_in_bound_count_only_the_start_pose_seen_ones(frame0_map, spy):
+    """The start sees half its rays; a trial that loses all of them from the bound but brings
+    in the other half is refused, though as many rays are in bound as before (and the step
+    lowers the loss: without the trial's loss of rays, the same step is kept)."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = displaced_start(gt)
+    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=1)
+    real = inspect.unwrap(dfslam.linearise)
+    swap = {"on": True}
+
+    def half_seen(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
+        first = torch.arange(len(uv)) < len(uv) // 2
+        if masks is None:  # the start: only the first half is seen
+            found = real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
+            masks = (found.seen & first, found.geo & first)
+            return real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks)
+        lin = real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks)
+        if swap["on"]:  # the trial: the seen half leaves the bound, the other comes in
+            lin = lin._replace(inside=~first)
+        return lin
+
+    spy("linearise", half_seen)
+    gen = torch.Generator()
+    T, _ = dfslam.track(model, lm, scene.K, colour, depth, start, gen)
+    torch.testing.assert_close(T, start)  # refused
+    swap["on"] = False
+    T, _ = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
+    assert not torch.equal(T, start)  # the same step, its rays in bound: kept
+
+
+def test_after_a_kept_step_the_next_is_solved_on_the_jacobian_at_the_new_pose(frame0_map,
+                                                                              spy):
+    """The Jacobian is made at the start, and again only after a kept step, from that step's
+    own linearisation; a refused step's next solve reuses the one it had."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)
+    real = inspect.unwrap(dfslam.linearise)
+    made = []
+
+    def recording(*args, **kwargs):
+        made.append(real(*args, **kwargs))
+        return made[-1]
+    spy("linearise", recording)
+    used = spy("jacobian")
+    steps = dfslam.lm_steps(model, lm, scene.K, colour, depth, displaced_start(gt),
+                            torch.Generator(), 5)
+    poses = [T.clone() for T, _ in steps]
+    kept = [not torch.equal(a, b) for a, b in zip(poses, poses[1:])]  # step 1, 2, ...
+    assert kept[0]
+    expected = [made[0]]
+    for k in range(len(kept) - 1):  # a next step follows step k + 1
+        if kept[k]:
+            expected.append(made[k + 1])
+    given = [c["lin"] for c in used]
+    assert len(given) == len(expected)
+    assert all(a is b for a, b in zip(given, expected))  # the very linearisations
+
+
+def test_a_step_without_a_solution_raises_the_damping_and_a_later_step_still_solves(
+        frame0_map, spy):
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = displaced_start(gt)
+    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)
+    real = inspect.unwrap(dfslam.lm_step)
+    answers = iter([None])
+
+    def first_unsolved(J, r, damping):
+        return next(answers, real(J, r, damping))
+    solves = spy("lm_step", first_unsolved)
+    steps = dfslam.lm_steps(model, lm, scene.K, colour, depth, start, torch.Generator(), 3)
+    poses = [T.clone() for T, _ in steps]
+    assert len(poses) == 4  # the start and three steps: the frame went on
+    torch.testing.assert_close(poses[1], start)  # the unsolved step moved nothing
+    dampings = [c["damping"] for c in solves]
+    assert dampings[1] == pytest.approx(10 * dampings[0], rel=1e-12)
+    assert not torch.equal(poses[2], start)  # the next one solved, and was kept
+
+
 def test_levenberg_marquardt_keeps_no_step_that_looks_away_from_the_map(tiny_model, spy):
     """A step kept must leave lm_keep_seen of the start's seen rays inside the bound: asking
     for more than all of them refuses every step, and a step past the trust region is taken
@@ -1451,6 +1539,26 @@ def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(
     assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is None
     est[:] = scene.poses[:3]
     assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is not None
+
+
+def test_a_frame_with_some_surface_inside_the_bound_is_tracked(tiny_model):
+    """Half of frame 0's measured surface inside the bound is enough: only a frame with none
+    keeps its guess."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 0)
+    T = gt.clone()
+    uv = torch.stack(torch.meshgrid(torch.arange(96), torch.arange(72), indexing="xy"), -1)
+    uv = uv.reshape(-1, 2)
+    rays_o, rays_d = dfslam.pixel_rays(uv.float(), scene.K, T.expand(len(uv), 4, 4))
+    x = rays_o + depth[uv[:, 1], uv[:, 0], None] * rays_d  # (P, 3) measured surface points
+    seen = depth[uv[:, 1], uv[:, 0]] > 0
+    middle = x[seen, 0].median()
+    bound = torch.tensor(scene.bound, dtype=torch.float32)
+    bound[0, 1] = middle  # the bound ends halfway across the surface
+    assert 0.3 < dfslam.inside_bound(x[seen], bound).float().mean() < 0.7
+    assert dfslam.untracked(bound, cfg, scene.K, depth, T) == ""
+    bound[0, 1] = x[seen, 0].min() - 0.01  # none of it
+    assert dfslam.untracked(bound, cfg, scene.K, depth, T) == "out of bound"
 
 
 def test_a_run_whose_frames_see_nothing_warns_once_naming_the_bound(tmp_path):
@@ -1820,6 +1928,30 @@ def test_after_a_frame_it_could_not_track_the_loop_starts_without_a_velocity(spy
     torch.testing.assert_close(starts[3], truth[5], atol=1e-5, rtol=0)  # frame 5: Eq. (12)
 
 
+def test_a_frame_none_of_whose_drawn_rays_is_seen_is_out_of_bound_and_ends_the_velocity(spy):
+    """track finds no drawn ray seen (its loss None) at frame 2: the frame says 'out of
+    bound' and keeps its guess, and frame 3 starts from it, without a velocity."""
+    A = rodrigues(torch.tensor([0.02, -0.01, 0.015, 0.01, 0.02, -0.015], dtype=torch.float64))
+    truth = [torch.eye(4, dtype=torch.float64)]
+    for _ in range(4):
+        truth.append(truth[-1] @ A)
+    truth = [T.float() for T in truth]
+
+    def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
+        n = len(calls)  # frames 1, 2, 3 call in turn
+        if n == 2:
+            return T_init, None
+        return truth[n], 0.0
+    calls = spy("track", track)
+    spy("map_keyframe", lambda model, cfg, K, keyframes, frame, gen: (frame.c2w, 0.0))
+    frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 4
+    steps = list(dfslam.slam(boundless_map(), small_cfg(track_edge=0), (8.0, 8.0, 3.5, 3.5),
+                             frames, truth[0], None, n_frames=4, depth_scale=1000.0))
+    assert [step.untracked for step in steps] == ["", "", "out of bound", ""]
+    assert steps[2].track_loss is None
+    torch.testing.assert_close(calls[2]["T_init"], steps[2].pose)  # frame 3: no velocity
+
+
 def test_frames_without_a_tracked_velocity_prior_are_tracked_longer(spy):
     """Frames 1..warmup_frames take warmup_factor x track_iters (frame 0 is not tracked);
     warmup_frames 0 is the paper's fixed count."""
@@ -2053,6 +2185,33 @@ def test_the_benchmark_prints_each_hot_path_step_side_by_side(capsys):
             assert all(n > 0 for n in numbers[:-1]), line
         assert re.search(r"x\d+\.\d\d$", line), line  # the ratio of the two medians
     assert re.search(r"peak memory .* \d+\.\d\d GiB", out)
+
+
+def test_the_benchmark_reports_ms_a_step_and_the_ratio_of_copy_0_to_the_last(monkeypatch,
+                                                                            capsys):
+    """Two copies of known speed, each step a call of 2 that sleeps 20 and 40 ms: 10 and 20 ms
+    a step (not a call), and the ratio printed is copy 0's over the last, 0.5."""
+    benchmark = data_script("benchmark")
+
+    def sleeping(seconds):
+        def step():
+            time.sleep(seconds)
+        return step
+
+    def hot_path(df, args):
+        call = 0.02 * (1 + df)  # copy 0: 20 ms a call, copy 1: 40 ms
+        names = ["start", "start + one step", "tracking", "adam", "mapping", "frame 0"]
+        return {name: (sleeping(call), 2) for name in names}
+    copies = iter([0, 1])
+    monkeypatch.setattr(benchmark, "load_code", lambda path, name: next(copies))
+    monkeypatch.setattr(benchmark, "hot_path", hot_path)
+    benchmark.main(["--code", "a", "b", "--repeats", "1"])
+    line = next(line for line in capsys.readouterr().out.splitlines()
+                if line.startswith("tracking"))
+    numbers = [float(n) for n in re.findall(r"\d+\.\d+", line)]
+    assert numbers[0] == pytest.approx(10, abs=3)  # copy 0's median, ms a step
+    assert numbers[2] == pytest.approx(20, abs=3)  # copy 1's
+    assert line.endswith("x0.50") or line.endswith("x0.49") or line.endswith("x0.51")
 
 
 def test_a_cpu_run_uses_the_stacked_lookup_and_the_model_the_paper_lookup(spy, tmp_path):
@@ -2479,6 +2638,15 @@ def test_a_bad_flag_exits_2_and_says_which(capsys, args, message):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("floor", ["0", "-0.001"])
+def test_a_depth_noise_floor_that_is_not_positive_exits_2_naming_it(capsys, floor):
+    """sigma = a + b (D - c)^2 with a <= 0 makes a weight 1 / sigma^2 infinite (or negative)."""
+    assert dfslam.main(["--scene", TINY, "--depth-noise", floor, "0.0019", "0.4"]) == 2
+    err = capsys.readouterr().err
+    assert "depth_noise" in err and "a > 0" in err
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_an_unavailable_device_exits_2(capsys):
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
@@ -2729,6 +2897,35 @@ def test_a_long_runs_line_says_the_time_left():
     line = dfslam.frame_line(4, 700, step, 1.5, 3725)
     assert line.endswith("1:02:05 left")
     assert line.startswith("frame    5/700")
+
+
+def test_a_frame_without_depth_says_so_and_only_out_of_bound_frames_warn(spy, tmp_path):
+    """The per-frame line names why a frame was not tracked; the warning about the bound is
+    for frames with depth that see nothing inside it, once, and never for a frame without
+    depth."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "frames": 4, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+
+    def loop(whys):
+        def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
+            for why, _ in zip(whys, frames):
+                yield dfslam.Step(T0, None, None, 0.0, 0.0, None, why)
+        return slam
+
+    lines = []
+    spy("slam", loop(["", "no depth", "no depth", ""]))
+    dfslam.run(cfg, scene, str(tmp_path), log=lines.append)
+    frames = [line for line in lines if line.startswith("frame")]
+    assert "track no depth" in frames[1]
+    assert not any(line.startswith("warning") for line in lines)
+
+    lines = []
+    spy("slam", loop(["", "no depth", "out of bound", "out of bound"]))
+    dfslam.run(cfg, scene, str(tmp_path), log=lines.append)
+    warnings = [k for k, line in enumerate(lines) if line.startswith("warning")]
+    assert len(warnings) == 1
+    assert "frame 3 sees no surface inside the bound" in lines[warnings[0]]
 
 
 def test_the_time_left_is_the_pace_so_far_times_the_frames_still_to_come(spy, tmp_path,
