@@ -115,7 +115,7 @@ class Config:
     scene_reso_a: int = 768  # authors: finest appearance cells across the largest extent
     coeff_init_g: float = 0.05  # authors: constant initial geometry coefficients
     coeff_init_a: float = 1.0  # authors: constant initial appearance coefficients
-    geo_hidden: int = 64  # paper: one hidden layer of 64; 0 = the authors' linear 18 -> 1
+    geo_hidden: int = 64  # paper, read as a hidden layer of 64; 0 = the authors' linear 18 -> 1
     color_hidden: int = 128  # paper: "two-layer, 128 channels": 18 -> 128 -> 3 (authors')
     shared_grids: bool = False  # ablation (paper Tables 6-8): one grid set (geometry's) for both
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
@@ -451,17 +451,21 @@ class FactorGrids(nn.Module):
 # s(x_i) = \mathrm{MLP}_g(f_g(x_i)) \tag{1}
 # $$
 #
-# The geometry decoder (18 $\to$ 64 $\to$ 1, GELU) turns a geometry feature into a truncated signed
-# distance. What readers most often get wrong: $s$ is in units of $tr$, not metres. $s = 1$ is
-# $tr = 6$ cm or more in front of a surface, $s = 0$ on it, $s < 0$ behind it. Eq. (2)'s
-# $\beta = 10$ only makes sense on that scale, and Eq. (9)-(10) then compare $s$ with 1 and
-# $s\,tr$ with a distance in metres. The colour decoder $\mathrm{MLP}_a$ (18 $\to$ 128 $\to$ 3,
-# GELU, sigmoid) is used by Eq. (6). The paper's "two-layer MLP with 128 channels" is read as two
-# linear layers with one hidden layer of 128 between them. The evidence is the authors' code,
-# which builds exactly that (`MLPRender_Fea` with two layers: 18 $\to$ 128, GELU, 128 $\to$ 3
-# without a bias, sigmoid). The paper alone would not settle it: its "single-layer MLP with 64
-# channels in the hidden layer" for geometry counts hidden layers, and counted that way
-# "two-layer" would mean two hidden layers of 128.
+# The geometry decoder turns a geometry feature into a truncated signed distance. What readers
+# most often get wrong: $s$ is in units of $tr$, not metres. $s = 1$ is $tr = 6$ cm or more in
+# front of a surface, $s = 0$ on it, $s < 0$ behind it. Eq. (2)'s $\beta = 10$ only makes sense
+# on that scale, and Eq. (9)-(10) then compare $s$ with 1 and $s\,tr$ with a distance in metres.
+#
+# How many layers: the paper's "single-layer MLP with 64 channels in the hidden layer" (geometry)
+# and "two-layer MLP with 128 channels" (colour) count linear layers, as the authors' configs do:
+# their geometry decoder (`num_layers: 1, hidden_dim: 64`) is one bias-free linear layer
+# 18 $\to$ 1, its 64 unused; their colour decoder two, 18 $\to$ 128, GELU, 128 $\to$ 3
+# without a bias, sigmoid, which is $\mathrm{MLP}_a$ here. The default geometry decoder here
+# reads the words the other way, as a hidden layer of 64 (18 $\to$ 64 $\to$ 1, the design's
+# choice; its GELU is ours, taken from the colour decoder). `--geo-hidden 0` is the authors'. On
+# `data/tiny` (seeds 0-2) theirs is the better of the two: the same final ATE (0.147 against
+# 0.148 cm), better as tracked (0.126 against 0.155) and a more complete mesh (0.71 against
+# 0.89 cm, 98.8 against 97.0 %).
 
 
 # %%

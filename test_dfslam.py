@@ -3444,12 +3444,22 @@ def test_the_factor_grid_slice_is_b_times_c_and_s_of_the_model(tiny_model):
 
 
 def test_the_model_size_curve_is_scene_models_count_and_a_dense_grids_grows_cubically():
+    """Fig. 7 like with like: ours the same at every size, its finest cell growing with the
+    side; a dense grid at those cells the same size at every side, one at fixed cells growing
+    with the volume."""
     cfg = small_cfg()
-    sides, ours, dense = figures.model_sizes(cfg, 0.05, sides=(1, 4, 16))
-    for side, n in zip(sides, ours):
-        assert n == n_params(dfslam.SceneModel(cfg, [[0, side]] * 3))
-    assert len(set(ours)) == 1  # Fig. 7: the same at every size
-    assert dense == pytest.approx([18 * 20 ** 3, 18 * 80 ** 3, 18 * 320 ** 3])  # 5 cm cells
+    m = figures.model_sizes(cfg, 0.05, sides=(1, 4, 16))
+    for side, n, cell in zip(m.sides, m.ours, m.ours_cell):
+        model = dfslam.SceneModel(cfg, [[0, side]] * 3)
+        assert n == n_params(model)
+        reso = model.geo.basis[-1].shape[-1]
+        assert cell == pytest.approx(model.geo.periods[-1].item() / (reso - 1))
+    assert len(set(m.ours)) == 1  # Fig. 7: the same at every size
+    np.testing.assert_allclose(m.ours_cell / m.sides, m.ours_cell[0] / m.sides[0])
+    assert m.ours_cell[0] == pytest.approx(1 / cfg.scene_reso_g, rel=0.1)  # about M / 64
+    np.testing.assert_allclose(m.dense_same, 18 * (m.sides / m.ours_cell) ** 3)
+    assert m.dense_same == pytest.approx([m.dense_same[0]] * 3)  # the same resolution a side
+    assert m.dense_fixed == pytest.approx([18 * 20 ** 3, 18 * 80 ** 3, 18 * 320 ** 3])  # 5 cm
 
 
 def test_the_steps_log_round_trips_and_a_step_not_run_is_nan(tmp_path):
@@ -3670,16 +3680,23 @@ def test_the_glance_figures_aligned_curve_is_each_frames_error_after_the_ates_al
 
 
 def test_the_model_size_figures_dense_grid_has_the_geometrys_finest_cells(spy):
+    """The fixed dense grid takes this map's finest geometry cell; the figure draws each
+    series of model_sizes' numbers."""
     scene = dfslam.load_scene(TINY)
     cfg = dfslam.as_config(scene.config)
-    ones = np.ones(2)
-    calls = spy("model_sizes", lambda cfg, cell: (ones, ones, ones), module=figures)
-    spy("draw_model_sizes", lambda *args: "drawn", module=figures)
-    figures.figure_of_model_size(cfg, scene.bound)
+    calls = spy("model_sizes", module=figures)
+    fig = figures.figure_of_model_size(cfg, scene.bound)
     finest = dfslam.SceneModel(cfg, scene.bound).geo
     reso = finest.basis[-1].shape[-1]
     cell = finest.periods[-1].item() / (reso - 1)  # a tile spans reso - 1 cells (end nodes)
-    assert calls[0]["cell"] == pytest.approx(cell, rel=1.5 / reso)
+    assert calls[0]["cell"] == pytest.approx(cell)
+    m = figures.model_sizes(cfg, cell)
+    size, resolution = fig.axes
+    drawn = [line.get_ydata() for line in size.lines]
+    for want, got in zip((m.ours, m.dense_same, m.dense_fixed), drawn):
+        np.testing.assert_allclose(got, want)
+    np.testing.assert_allclose(resolution.lines[0].get_ydata(), 100 * m.ours_cell)
+    np.testing.assert_allclose(resolution.lines[1].get_ydata(), 100 * cell)
 
 
 def test_upright_surface_counts_only_where_its_neighbouring_pixels_have_depth():

@@ -850,46 +850,85 @@ def figure_of_glance(scene, ids, est, steps):
 # %% [markdown]
 # ### Model size against scene size (Fig. 7)
 #
-# `SceneModel`'s parameters on cubes of 1 to 40 m stay the same, since the basis is tiled; a dense
-# grid of as many channels, with cells as fine as the geometry's finest, grows with the volume.
+# `SceneModel`'s parameters on cubes of 1 to 40 m stay the same, since the basis is tiled; the
+# price is resolution, since the tiles, and so the cells, grow with the scene (`SceneModel`'s
+# periods follow the bound's largest extent). Two dense grids of as many channels compare like
+# with like: one with cells as fine as the factor grids' finest at each size (as many parameters
+# at every size, about 100 times ours), and one whose cells stay as fine as this map's (it grows
+# with the volume). The right panel shows the resolution each gets.
 
 
 # %%
+class ModelSizes(NamedTuple):
+    """Fig. 7's numbers, each (sides,): parameters and the finest geometry cell (m)."""
+    sides: np.ndarray  # side of a cubic scene (m)
+    ours: np.ndarray  # SceneModel's parameters
+    ours_cell: np.ndarray  # its finest geometry cell: a finest tile / its cells
+    dense_same: np.ndarray  # a dense grid with ours_cell cells, as many channels
+    dense_fixed: np.ndarray  # a dense grid with `cell`-metre cells at every size
+    cell: float  # the fixed cell (m)
+
+
+def finest_cell(model):
+    """The geometry's finest basis cell (m): its tile over the cells between end nodes."""
+    finest = model.geo
+    reso = finest.basis[-1].shape[-1]
+    return finest.periods[-1].item() / (reso - 1)
+
+
 def model_sizes(cfg, cell, sides=(1, 2, 5, 10, 20, 40)):
-    """SceneModel's parameters on cubes of these sides (m), and those of a dense grid of as
-    many channels with `cell`-metre cells -> (sides, ours, dense)."""
+    """SceneModel's parameters and finest cell on cubes of these sides (m), and those of dense
+    grids of as many channels, at those cells and at `cell`-metre cells -> ModelSizes."""
+    channels = sum(cfg.basis_dims)
     ours = []
+    ours_cell = []
     for side in sides:
         model = dfslam.SceneModel(cfg, [[0, side]] * 3)
         ours.append(sum(p.numel() for p in model.parameters()))
-    dense = [sum(cfg.basis_dims) * (side / cell) ** 3 for side in sides]
+        ours_cell.append(finest_cell(model))
+
     sides = np.array(sides, float)
-    return sides, np.array(ours, float), np.array(dense)
+    ours_cell = np.array(ours_cell)
+    dense_same = channels * (sides / ours_cell) ** 3
+    dense_fixed = channels * (sides / cell) ** 3
+    ours = np.array(ours, float)
+    return ModelSizes(sides, ours, ours_cell, dense_same, dense_fixed, cell)
 
 
-def draw_model_sizes(sides, ours, dense, cell_cm):
-    """model_sizes' numbers -> a Figure, both axes logarithmic, as the paper's Fig. 7."""
-    fig = Figure(figsize=(6.5, 4.8), layout="constrained")
-    ax = fig.subplots()
+def draw_model_sizes(m):
+    """ModelSizes -> a Figure: parameters against the side, as the paper's Fig. 7, and the
+    cell each gets, both axes logarithmic."""
+    fig = Figure(figsize=(11, 4.6), layout="constrained")
+    size, resolution = fig.subplots(1, 2)
+    fixed_cm = 100 * m.cell
 
-    ax.loglog(sides, ours, "o-", color="tab:orange", label="factor grids + decoders (this model)")
-    ax.loglog(sides, dense, "s--", color="0.3",
-              label=f"dense grid, {cell_cm:.1f} cm cells, same channels")
+    ours = "factor grids + decoders (this model)"
+    same = "dense grid, cells as fine as ours at each size"
+    fixed = f"dense grid, {fixed_cm:.1f} cm cells at every size"
+    size.loglog(m.sides, m.ours, "o-", color="tab:orange", label=ours)
+    size.loglog(m.sides, m.dense_same, "^:", color="tab:blue", label=same)
+    size.loglog(m.sides, m.dense_fixed, "s--", color="0.3", label=fixed)
+    size.set_ylabel("parameters")
+    size.set_title("Model size against scene size (Fig. 7)")
 
-    ax.set_xlabel("side of a cubic scene [m]")
-    ax.set_ylabel("parameters")
-    ax.set_title("Model size against scene size (Fig. 7)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    resolution.loglog(m.sides, 100 * m.ours_cell, "o-", color="tab:orange", label=ours)
+    resolution.loglog(m.sides, np.full(len(m.sides), fixed_cm), "s--", color="0.3",
+                      label=fixed)
+    resolution.set_ylabel("finest geometry cell [cm]")
+    resolution.set_title("The resolution each gets")
 
+    for ax in (size, resolution):
+        ax.set_xlabel("side of a cubic scene [m]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
     return fig
 
 
 def figure_of_model_size(cfg, bound):
-    """Fig. 7 against a dense grid with this map's finest geometry cells (M / scene_reso_g)."""
-    extent = np.ptp(np.asarray(bound, dtype=float), 1)  # (3,) metres
-    cell = extent.max() / cfg.scene_reso_g  # metres
-    return draw_model_sizes(*model_sizes(cfg, cell), 100 * cell)
+    """Fig. 7, the fixed dense grid with this map's finest geometry cells (about M /
+    scene_reso_g)."""
+    model = dfslam.SceneModel(cfg, bound)
+    return draw_model_sizes(model_sizes(cfg, finest_cell(model)))
 
 
 # %% [markdown]
