@@ -60,7 +60,8 @@ from scipy.spatial.transform import Rotation
 # a run's map (`figures.py`), and the evaluation that runs both (`evaluate.py`).
 #
 # Each section opens with the paper's equations, numbered as the paper numbers them, and then the
-# code; the line that computes an equation carries `# Eq. (k)`. The cells only define functions:
+# code; the line that computes an equation carries `# Eq. (k)`. What is ours and not the paper's is
+# marked so where it comes, in a heading or a `Config` comment. The cells only define functions:
 # run them all, then call `run` or `main` (the README's "In a notebook" shows how).
 #
 # | paper | equations | here |
@@ -70,6 +71,8 @@ from scipy.spatial.transform import Rotation
 # | Sec. 3.3, losses | (7)-(11) | `loss_terms`, `total_loss`, `frame_loss` |
 # | Sec. 3.3, tracking | (12) | `const_velocity`, `track` |
 # | Sec. 3.3, mapping | (11) | `select_window`, `map_window`, `slam` |
+# | ours: Levenberg-Marquardt tracking (default) | (11) | `linearise`, `jacobian`, `lm_steps` |
+# | ours: the same lookup, faster on a CPU | | `trilinear_stacked` |
 #
 # Conventions: poses are camera-to-world 4 x 4 matrices in OpenCV axes (x right, y down, z
 # forward); the decoded SDF $s$ is in units of the truncation distance $tr$; shapes in comments
