@@ -5,17 +5,19 @@ Paper: "DF-SLAM: Dictionary Factors Representation for High-Fidelity Neural Impl
 SLAM System" (Wei et al., arXiv 2404.17876). Equations are numbered (1)-(12) in the order they
 appear in the paper.
 
-Included, in the paper's order: factor grids (multi-level basis grids tiled over the scene x a
-coefficient grid, for geometry and for appearance), the decoders, TSDF-to-weight conversion,
-depth and feature-integration colour rendering, the four losses, constant-velocity tracking,
-windowed keyframe mapping with joint pose refinement; what this reference adds, marked as ours
-where it comes: a Levenberg-Marquardt tracker beside the authors' Adam, how the final trajectory
-carries the frames between keyframes, a faster CPU lookup.
-Then what the command needs: the scene reader (one layout: data/prepare_*.py convert other
-datasets), the run's trajectories, metrics and map, and the command line.
-Beside it in data/, reading a run's folder through this file's functions: the mesh and the
-re-rendered views (data/reconstruct.py), the figures of the method at work (data/figures.py),
-the evaluation against ground truth that runs both (data/evaluate.py), the benchmark.
+Included, in the paper's order, as the paper gives it and, where it is silent, as the authors'
+code runs it: factor grids (multi-level basis grids tiled over the scene x a coefficient grid,
+for geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and
+feature-integration colour rendering, the four losses, constant-velocity tracking by Adam,
+windowed keyframe mapping with joint pose refinement. The one thing of ours: a faster CPU lookup
+that gives the same values. Then what the command needs: the scene reader (one layout:
+data/prepare_*.py convert other datasets), the run's trajectory, metrics and map, and the
+command line.
+Beside it in data/, each plugging into this file's loop or reading a run's folder through its
+functions: our additions that change results (data/lm_tracker.py: Levenberg-Marquardt tracking,
+depth-noise weights, a warm-up; data/blend.py: a trajectory from the refined keyframes), the
+mesh and the re-rendered views (data/reconstruct.py), the figures (data/figures.py), the
+evaluation that runs them (data/evaluate.py), the benchmark.
 Left out: the authors' two processes (they strictly alternate: one loop is the same algorithm),
 a GUI, custom CUDA.
 
@@ -51,19 +53,16 @@ from scipy.spatial.transform import Rotation
 # # DF-SLAM, read beside the paper
 #
 # This notebook is `dfslam.py` itself, opened by Jupytext: the file is the program, and its
-# `# %% [markdown]` cells are these notes. It follows the paper's order: the scene representation
-# (Sec. 3.1), feature integration rendering (Sec. 3.2), the losses, tracking and mapping (Sec. 3.3).
-# What this reference adds to the paper is marked as ours where it comes: the Levenberg-Marquardt
-# tracker (beside the authors' Adam, in Sec. 3.3), the final trajectory's frames between keyframes
-# and, after the loop, a faster CPU lookup. Then
-# what a run needs around the method: the scene reader, the trajectory, and the command line.
-# What is not the method lives beside this file in `data/`:
-# the mesh and the re-rendered views (`reconstruct.py`), figures of the method at work drawn from
-# a run's map (`figures.py`), and the evaluation that runs both (`evaluate.py`).
+# `# %% [markdown]` cells are these notes. It is DF-SLAM as the paper gives it, and where the paper
+# is silent, as the authors' code runs it, in the paper's order: the scene representation
+# (Sec. 3.1), feature integration rendering (Sec. 3.2), the losses, tracking and mapping
+# (Sec. 3.3); then what a run needs around the method: the scene reader, the trajectory, and the
+# command line. The one piece of ours, a faster CPU lookup with the same values, sits after the
+# loop. What is not the method lives beside this file in `data/`, and so does every addition of
+# ours that changes a result (`lm_tracker.py`, `blend.py`).
 #
 # Each section opens with the paper's equations, numbered as the paper numbers them, and then the
-# code; the line that computes an equation carries `# Eq. (k)`. What is ours and not the paper's is
-# marked so where it comes, in a heading or a `Config` comment. The cells only define functions:
+# code; the line that computes an equation carries `# Eq. (k)`. The cells only define functions:
 # run them all, then call `run` or `main` (the README's "In a notebook" shows how).
 #
 # | paper | equations | here |
@@ -73,8 +72,6 @@ from scipy.spatial.transform import Rotation
 # | Sec. 3.3, losses | (7)-(11) | `loss_terms`, `total_loss`, `frame_loss` |
 # | Sec. 3.3, tracking | (12) | `const_velocity`, `track` |
 # | Sec. 3.3, mapping | (11) | `select_window`, `map_window`, `slam` |
-# | ours: Levenberg-Marquardt tracking (default) | (11) | `linearise`, `jacobian`, `lm_steps` |
-# | ours: the final poses of the frames between keyframes | | `final_trajectory`, `blend_poses` |
 # | ours: the same lookup, faster on a CPU | | `trilinear_stacked` |
 #
 # Conventions: poses are camera-to-world 4 x 4 matrices in OpenCV axes (x right, y down, z
@@ -121,7 +118,7 @@ class Config:
     scene_reso_a: int = 768  # authors: finest appearance cells across the largest extent
     coeff_init_g: float = 0.05  # authors: constant initial geometry coefficients
     coeff_init_a: float = 1.0  # authors: constant initial appearance coefficients
-    geo_hidden: int = 64  # paper, read as a hidden layer of 64; 0 = the authors' linear 18 -> 1
+    geo_hidden: int = 0  # authors: linear 18 -> 1 (the paper's words; see Eq. (1)); 64: a hidden layer
     color_hidden: int = 128  # paper: "two-layer, 128 channels": 18 -> 128 -> 3 (authors')
     shared_grids: bool = False  # ablation (paper Tables 6-8): one grid set (geometry's) for both
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
@@ -137,24 +134,14 @@ class Config:
     track_weights: Losses = Losses(5.0, 0.1, 10.0, 5000.0, 50.0)  # authors' tracker (Replica)
     map_weights: Losses = Losses(5.0, 0.1, 5.0, 2000.0, 10.0)  # authors' mapper (Replica)
     centre_band: float = 0.4  # authors: SDF centre band |z - D| < 0.4 tr, tail the rest of tr
-    depth_noise: tuple = (1.0, 0.0, 0.0)  # ours: tracking depth sigma a + b (D - c)^2; b = 0: flat
     # -- tracking (Sec. 3.3; learning rates and betas from the authors)
     track_pixels: int = 2000  # paper: R_t
     track_iters: int = 8  # paper (Replica)
-    warmup_frames: int = 3  # ours: frames 1..3 lack a velocity prior from tracked motion; 0 = paper
-    warmup_factor: int = 5  # ours: so they take this many times track_iters (see track_iters)
     track_edge: int = 75  # authors: border (px of the input, before --downscale) not tracked
     track_lr_trans: float = 0.002  # authors' lr_T (m)
     track_lr_rot: float = 0.002  # authors' lr_R 0.001 on a quaternion ~ 0.002 rad
     track_betas: tuple = (0.5, 0.999)  # authors: Adam betas for the pose
     track_outlier: float = 10.0  # authors: depth/SDF terms skip rays > 10 x median depth error
-    tracker: str = "lm"  # ours: Levenberg-Marquardt on the loss's residuals; "adam": authors'
-    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~2 Adam iterations' time
-    lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a rejected step, /10 kept
-    lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
-    lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (a fixed cap)
-    lm_max_rot: float = 0.0873  # ours: and to turn 0.0873 rad = 5 degrees
-    lm_keep_seen: float = 0.9  # ours: a step must keep this share of the start's seen rays in bound
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)
     map_every: int = 4  # paper: map every k-th frame (each mapped frame becomes a keyframe)
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
@@ -172,15 +159,6 @@ class Config:
     covis_near: float = 0.8  # authors: the nearest point, a fraction of the measured depth
     covis_behind: float = 0.5  # authors: metres behind the measured depth
     covis_margin: int = 20  # authors: image border (px) a projection must clear
-    # -- reconstruction and evaluation (read by data/: the authors' meshing; the field's protocol)
-    mesh_voxel: float = 0.01  # authors (Replica): marching-cubes grid spacing (m)
-    mesh_samples: int = 200_000  # NICE-SLAM protocol: surface samples per mesh for acc / comp
-    comp_threshold: float = 0.05  # NICE-SLAM protocol: completion ratio counts gt within 5 cm
-    eval_every: int = 4  # re-render every k-th input view for depth L1 and PSNR
-    eval_pixels: int = 8192  # ours: a view is scored on this many of its pixels with depth (0: all)
-    n_pictures: int = 3  # input | rendered | error pictures written
-    picture_dpi: int = 100  # pixels per inch of each picture and figure (PNG)
-    render_chunk: int = 8192  # rays per batch when rendering whole images
     # -- input and run
     frames: int = 0  # use the first N frames (0 = all)
     stride: int = 1  # use every k-th frame
@@ -189,7 +167,7 @@ class Config:
     bound_margin: float = 1.0  # metres added around a bound estimated from the first frame
     seed: int = 0  # same seed, device and thread count: the same trajectory
     device: str = "auto"  # auto = cuda, then mps, then cpu
-    lookup_split: int = 8  # CPU lookup (trilinear_stacked): points in this many batches
+    lookup_split: int = 8  # ours: the CPU lookup (trilinear_stacked) runs points in this many batches
 
 
 # %% [markdown]
@@ -467,12 +445,9 @@ class FactorGrids(nn.Module):
 # and "two-layer MLP with 128 channels" (colour) count linear layers, as the authors' configs do:
 # their geometry decoder (`num_layers: 1, hidden_dim: 64`) is one bias-free linear layer
 # 18 $\to$ 1, its 64 unused; their colour decoder two, 18 $\to$ 128, GELU, 128 $\to$ 3
-# without a bias, sigmoid, which is $\mathrm{MLP}_a$ here. The default geometry decoder here
-# reads the words the other way, as a hidden layer of 64 (18 $\to$ 64 $\to$ 1, the design's
-# choice; its GELU is ours, taken from the colour decoder). `--geo-hidden 0` is the authors'. On
-# `data/tiny` (seeds 0-2) theirs is the better of the two: the same final ATE (0.147 against
-# 0.148 cm), better as tracked (0.126 against 0.155) and a more complete mesh (0.71 against
-# 0.89 cm, 98.8 against 97.0 %).
+# without a bias, sigmoid, which is $\mathrm{MLP}_a$ here. Both are the defaults. Read the other
+# way, the words give a hidden layer of 64: `--geo-hidden 64` (18 $\to$ 64, GELU, $\to$ 1; the
+# GELU is ours, taken from the colour decoder; the README measures the two).
 
 
 # %%
@@ -506,7 +481,7 @@ class SceneModel(nn.Module):
             self.app = grids(periods_a, cfg.coeff_init_a, lookup)  # appearance
 
         h = cfg.geo_hidden
-        if h:  # paper: 18 -> 64 -> 1
+        if h:  # the paper's words read as a hidden layer: 18 -> h -> 1
             self.geo_decoder = nn.Sequential(
                 nn.Linear(n_feat, h),
                 nn.GELU(),
@@ -748,32 +723,19 @@ def ray_mean(err, mask):
     return per_ray.sum() / (count > 0).sum().clamp(min=1)
 
 
-def noise_weights(depth_m, geo, noise):
-    """Each ray's inverse variance of its measured depth depth_m (R,), sigma = a + b (D - c)^2
-    for noise = (a, b, c), divided by its mean over the rays geo (R,) keeps: (R,), mean 1
-    there. b = 0: every ray 1."""
-    a, b, c = noise
-    inverse_variance = 1 / (a + b * (depth_m - c) ** 2) ** 2  # (R,)
-    mean = masked_mean(inverse_variance, geo)
-    return inverse_variance / torch.where(mean > 0, mean, 1)
-
-
-def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band,
-               noise=Config.depth_noise):
+def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band):
     """The losses of Eq. (7)-(10) -> Losses. rgb, rgb_m (R, 3) rendered and measured; depth,
     depth_m (R,); sdf, z_vals (R, S); seen (R,) rays the colour term sees, geo (R,) those the
-    depth and SDF terms see; noise, the depth sensor's (noise_weights), weights the terms
-    measured against the depth, Eq. (8) and (10)."""
+    depth and SDF terms see."""
     front, centre, tail = sample_masks(z_vals, depth_m, tr=tr, centre_band=centre_band)
     front = front & geo[:, None]  # (R, S)
     centre = centre & geo[:, None]
     tail = tail & geo[:, None]
-    w = noise_weights(depth_m, geo, noise)  # (R,)
 
     # s is in units of tr: the SDF terms compare s tr with the distance to the measured surface.
-    sdf_err = (sdf * tr + z_vals - depth_m[:, None]) ** 2 * w[:, None]  # (R, S) metres^2
+    sdf_err = (sdf * tr + z_vals - depth_m[:, None]) ** 2  # (R, S) metres^2
     colour = masked_mean(((rgb_m - rgb) ** 2).mean(-1), seen)  # Eq. (7)
-    depth = masked_mean((depth_m - depth) ** 2 * w, geo)  # Eq. (8)
+    depth = masked_mean((depth_m - depth) ** 2, geo)  # Eq. (8)
     free_space = ray_mean((sdf - 1) ** 2, front)  # Eq. (9): target s = 1, i.e. tr
     sdf_centre = ray_mean(sdf_err, centre)  # Eq. (10), centre band
     sdf_tail = ray_mean(sdf_err, tail)  # Eq. (10), tail band
@@ -793,18 +755,6 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
 # whose measured surface point lies outside the bound, are skipped by every term. While tracking,
 # a ray whose depth error exceeds 10 times the median skips the depth and SDF terms (the authors'
 # rule against occlusions and holes in the map); mapping keeps every ray.
-#
-# **Depth noise (ours, tracking only).** A structured-light sensor's depth error grows with the
-# square of the depth: for the Kinect, $\sigma_z \approx 1.2\,\mathrm{mm} + 1.9\,\mathrm{mm}
-# \cdot (z/\mathrm{m} - 0.4)^2$ (Nguyen et al., 3DIMPVT 2012), 1.9 mm at 1 m and 14 mm at 3 m.
-# With `depth_noise` = $(a, b, c)$ for $\sigma = a + b\,(D - c)^2$, the tracker's terms measured
-# against the depth, Eq. (8) and (10), are weighted: ray $r$ weighs $w_r \propto 1/\sigma(D(r))^2$,
-# scaled to mean 1 over the rays the depth term sees, so that the $\lambda$ keep their meaning.
-# These are the maximum-likelihood weights under the sensor's noise: a residual of standard
-# deviation $\sigma$ counts as $(r / \sigma)^2$, so a reading at 3 m counts about 55 times less than
-# one at 1 m. Eq. (8) is then an exact weighted mean; the SDF bands are not quite, since their
-# weights have mean 1 over the depth term's rays, not over each band's own. The default $b = 0$
-# weighs every ray alike (the paper); the TUM converter writes the Kinect's.
 
 
 # %%
@@ -832,8 +782,7 @@ def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier):
     return seen, geo
 
 
-def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier,
-               noise=Config.depth_noise):
+def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier):
     """Eq. (11) and its terms for pixels uv (R, 2) seen from c2w (R, 4, 4), measured rgb_m
     (R, 3), depth_m (R,). Rays without depth, or whose measured surface point lies outside the
     map's bound, are skipped (as the authors); rays whose depth error exceeds `outlier` x the
@@ -842,7 +791,7 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier,
     rgb, depth, sdf, z_vals = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
     seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(), outlier)
     terms = loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, tr=cfg.tr,
-                       centre_band=cfg.centre_band, noise=noise)
+                       centre_band=cfg.centre_band)
     return total_loss(terms, weights), terms
 
 
@@ -860,8 +809,7 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier,
 # (the authors extrapolate quaternions and translations linearly, which is close for small
 # motions). Composition is exact for motion at constant velocity, which a test checks.
 #
-# Until two poses exist there is no velocity: frame 1 starts from frame 0's pose, and frames 1-3
-# take 5 times the iterations (ours; `--warmup-frames 0` is the paper).
+# Until two poses exist there is no velocity: frame 1 starts from frame 0's pose.
 
 
 # %%
@@ -898,10 +846,13 @@ def untracked(bound, cfg, K, depth, T):
 
 
 # %% [markdown]
-# Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. The authors' tracker
-# (`--tracker adam`): each iteration draws $R_t = 2000$ fresh pixels clear of the image border,
-# evaluates Eq. (11) with the tracking weights, and takes an Adam step on the twist. The pose
-# kept is the one with the lowest loss seen, not the last, as in the authors' code.
+# Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. Each of `track_iters`
+# iterations draws $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with
+# the tracking weights, and takes an Adam step; the pose kept is the one with the lowest loss
+# seen, not the last. The optimiser, its betas and its rates are the authors', but not its
+# variables: they move a quaternion and a world translation, this file the twist $\xi$ on the
+# right of the guess (the preliminaries), their quaternion rate read as radians. A tracker is
+# any function of this signature: `slam` takes one (`data/lm_tracker.py` holds ours).
 
 
 # %%
@@ -937,8 +888,7 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
             rgb_m = colour[v, u]  # (R, 3)
             depth_m = depth[v, u]  # (R,)
             loss, _ = frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen,
-                                 weights=cfg.track_weights, outlier=cfg.track_outlier,
-                                 noise=cfg.depth_noise)
+                                 weights=cfg.track_weights, outlier=cfg.track_outlier)
             yield T.detach(), loss.detach()
 
             opt.zero_grad()
@@ -948,335 +898,13 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         model.requires_grad_(True)
 
 
-# %% [markdown]
-# ### Tracking by Levenberg-Marquardt (ours)
-#
-# Every term of Eq. (7)-(10) is a mean of squared residuals, so Eq. (11) is a weighted sum of
-# squares, $\mathcal{L}(\xi) = \sum_k r_k(\xi)^2$, with each residual scaled by
-# $\sqrt{\lambda / n}$ for its term's weight $\lambda$ and count $n$. Sums of squares have their
-# own optimisers, the Gauss-Newton family that dense RGB-D trackers use: KinectFusion's ICP
-# (Newcombe et al., ISMAR 2011) on point-to-plane distances, DVO-SLAM (Kerl et al., IROS 2013) on
-# photometric and depth residuals. Here it is Levenberg-Marquardt on Eq. (11) itself. The pose is
-# never updated additively: each step composes $\mathbf{T} \leftarrow \mathbf{T}\exp(\delta^\wedge)$
-# and the next is linearised afresh at $\delta = 0$, where
-# $r(\mathbf{T}\exp(\delta^\wedge)) \approx r(\mathbf{T}) + J\delta$ and $\delta$ solves
-#
-# $$
-# \left(J^\top J + \mu \, \mathrm{diag}(J^\top J)\right) \delta = -J^\top r
-# $$
-#
-# With $\mu \to 0$ it is Gauss-Newton's step; a step that raises the loss is refused and $\mu$
-# grows tenfold, a kept one shrinks it tenfold. Large $\mu$ tends to a short step along the
-# gradient scaled by $\mathrm{diag}(J^\top J)^{-1}$ (Marquardt's scaling), not along the gradient
-# itself. It has no learning
-# rate: its steps are as long as the loss says, where Adam's are about its rate whatever the
-# gradient. On the harder synthetic rooms its 3 steps track better than the authors' Adam at 10
-# iterations (those rooms' setting; `Config`'s `track_iters` is the paper's 8), in less time.
-#
-# $J$ has 6 columns, one per component of the twist $\xi = (\rho, \phi)$. A sample at $p$ in the
-# camera lands at $x = \mathbf{R}(p + \rho + \phi \times p) + t$ to first order, so
-# $\partial x / \partial \rho = \mathbf{R}$ and
-# $\partial x / \partial \phi = -\mathbf{R}[p]_\times$.
-# Each residual depends on the samples of one ray only, and each SDF residual on one sample only,
-# so every sample gets its own copy of the increment, and a backward pass yields a row per ray
-# (or per sample) at once. The passes are what it costs, so they are few: every route from a
-# residual to the pose through the geometry runs through the samples' SDF $s_i$, each moved by
-# its own copy alone, so one pass through the geometry grids gives every $\partial s_i /
-# \partial \xi$, and the depth and SDF rows are their (cheap) derivatives by $s_i$ times those.
-# Colour's three rows take a pass each through the appearance grids. `jacobian` so makes nine
-# `autograd.grad` calls: four through the grids (geometry once, appearance once a colour) and
-# five cheap ones, from residuals to the samples' SDF only (a test counts them). With the colour
-# weights detached (the authors'), colour's rows see the features only, as Adam's gradient does.
-# The depth-noise weights (`depth_noise`, Eq. (11)'s cell) scale a ray's depth and SDF rows; they
-# depend on the measured depth and the rays seen only, so they too stay fixed for the frame.
-#
-# What keeps it from running away where the map is young or the view leaves it:
-# - **One function a frame.** The pixels and their samples are drawn once, and so are the rays
-#   each term sees, the depth outliers and the counts that scale every residual, all at the start
-#   pose. Recomputed at each trial pose, a step that carried rays out of the bound or into the
-#   outliers would drop their residuals, and "lower" the loss by seeing less.
-# - **A cap on the step.** A step is shortened, as a whole, to move at most `lm_max_trans` (5 cm)
-#   and turn at most `lm_max_rot` (5°): a fixed cap, not an adaptive trust region (no radius grows
-#   or shrinks with the ratio of actual to predicted decrease; the damping does that work). A step
-#   is refused if fewer than `lm_keep_seen` (90 %) of the start's seen rays still meet the surface
-#   inside the bound.
-# - **No solve that cannot succeed.** A column of zeros in $J$ (a direction nothing depends on)
-#   gets a floor on its damping and no motion; a system with no solution refuses the step.
-# - **A frame that sees nothing of the map** (no measured surface point inside the bound) is not
-#   tracked: it keeps its guess, its line says `out of bound`, the run warns once, and the next
-#   frame starts from it without a velocity.
-
-
 # %%
-class Linearised(NamedTuple):
-    """Eq. (11)'s residuals at a pose, with what their Jacobian needs: per ray, colour's three
-    (R, 3) and depth's one (R,), kept apart so that each row's backward pass runs through its
-    own field only; per sample (R, S), the SDF terms'; the samples' SDF twice, (R, S) each:
-    `sdf_grid`, decoded from the grids at the moved points, and `sdf`, a detached copy that
-    the residuals were computed from (jacobian joins them); each sample's copy of the twist
-    increment (rho, phi), both (R, S, 3), from which the points were moved; the rays (R,) the
-    terms saw (`seen`, `geo`, as rays_seen's), and those whose measured surface point lies
-    inside the bound at this pose (`inside`)."""
-    colour: torch.Tensor
-    depth: torch.Tensor
-    per_sample: torch.Tensor
-    sdf_grid: torch.Tensor
-    sdf: torch.Tensor
-    rho: torch.Tensor
-    phi: torch.Tensor
-    seen: torch.Tensor
-    geo: torch.Tensor
-    inside: torch.Tensor
-
-    def per_ray(self):
-        """The residuals of each ray (R, 4): colour's three, then depth's."""
-        return torch.cat([self.colour, self.depth[:, None]], -1)
-
-    def residuals(self):
-        """All residuals, detached (R * (4 + S),), whose squares sum to Eq. (11)."""
-        return torch.cat([self.per_ray().reshape(-1), self.per_sample.reshape(-1)]).detach()
-
-
-def mean_scale(mask):
-    """sqrt(1 / count) where mask (R,) is set: a masked mean of squares as a sum of squares."""
-    return mask / mask.sum().clamp(min=1).sqrt()
-
-
-def ray_mean_scale(mask):
-    """The same for ray_mean (R, S): a mean over each ray's masked samples, then over rays."""
-    count = mask.sum(-1, keepdim=True)  # (R, 1)
-    rays = (count > 0).sum()
-    return mask / (count.clamp(min=1) * rays.clamp(min=1)).sqrt()
-
-
-def residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre_band, weights,
-              noise=Config.depth_noise):
-    """Eq. (11) as residuals whose squares sum to total_loss(loss_terms(...)), arguments as
-    loss_terms' -> colour's (R, 3), depth's (R,), per sample (R, S). A sample is in one SDF
-    band at most."""
-    front, centre, tail = sample_masks(z_vals, depth_m, tr=tr, centre_band=centre_band)
-    front = front & geo[:, None]  # (R, S)
-    centre = centre & geo[:, None]
-    tail = tail & geo[:, None]
-    lam = weights
-    w = noise_weights(depth_m, geo, noise).sqrt()  # (R,)
-
-    colour = (rgb_m - rgb) * (lam.colour / 3) ** 0.5 * mean_scale(seen)[:, None]  # Eq. (7)
-    depth = (depth_m - depth) * lam.depth ** 0.5 * mean_scale(geo) * w  # Eq. (8)
-    free_space = (sdf - 1) * lam.free_space ** 0.5 * ray_mean_scale(front)  # Eq. (9)
-    band = (lam.sdf_centre ** 0.5 * ray_mean_scale(centre)
-            + lam.sdf_tail ** 0.5 * ray_mean_scale(tail)) * w[:, None]
-    sdf_band = (sdf * tr + z_vals - depth_m[:, None]) * band  # Eq. (10), both bands
-    return colour, depth, free_space + sdf_band
-
-
-# %%
-def linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
-    """Eq. (11)'s residuals for pixels uv (R, 2) seen from T (4, 4), samples at z_vals (R, S),
-    with the tracking weights and outlier rule -> Linearised. Each sample's point is moved by
-    its own increment, p + rho + phi x p in the camera: exp(xi) p to first order, so the
-    derivatives at zero are the exponential's. masks, the rays (seen, geo) (R,) the terms see:
-    None, those rays_seen finds at T."""
-    d_cam = camera_directions(uv.to(z_vals.dtype), K)  # (R, 3)
-    p = z_vals[..., None] * d_cam[:, None]  # camera coordinates of the samples (R, S, 3)
-
-    rho = torch.zeros_like(p, requires_grad=True)
-    phi = torch.zeros_like(p, requires_grad=True)
-
-    moved = p + rho + torch.linalg.cross(phi, p, dim=-1)
-    R = T[:3, :3]
-    t = T[:3, 3]
-    x = moved @ R.T + t  # world (R, S, 3)
-
-    sdf_grid, f_a = model.sdf_and_features(x.reshape(-1, 3))
-    sdf_grid = sdf_grid.view(z_vals.shape)  # (R, S), back to the increments
-    sdf = sdf_grid.detach().requires_grad_()  # where the geometric rows meet the grids
-    rgb, depth = composite(model.color_decoder, sdf, f_a.view(*z_vals.shape, -1), z_vals,
-                           beta=cfg.beta, detach_color_weights=cfg.detach_color_weights,
-                           volume_rendering=cfg.volume_rendering)
-    rays_o = t.expand(len(uv), 3)
-    rays_d = d_cam @ R.T
-    inside, geo_here = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(),
-                                 cfg.track_outlier)
-    seen, geo = masks or (inside, geo_here)
-    colour, depth, per_sample = residuals(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo,
-                                          tr=cfg.tr, centre_band=cfg.centre_band,
-                                          weights=cfg.track_weights, noise=cfg.depth_noise)
-    return Linearised(colour, depth, per_sample, sdf_grid, sdf, rho, phi, seen, geo, inside)
-
-
-def jacobian(lin):
-    """The residuals' Jacobian (R * (4 + S), 6) in Linearised.residuals' order, with respect to
-    the twist (rho, phi) applied on the right of the pose.
-
-    Every route from a residual to the twist through the geometry passes through the samples'
-    SDF, and each sample's SDF moves with its own increment only. So one backward pass through
-    the geometry grids gives each sample's ds/d(rho, phi) (6,), and a residual's geometric part
-    is its derivative by the SDF (cheap: no grid lookup on the way) times those. What is left,
-    the colour residuals' way through the appearance features, takes a pass each."""
-    grads = torch.autograd.grad(lin.sdf_grid.sum(), (lin.rho, lin.phi), retain_graph=True)
-    per_sample_s = torch.cat(grads, -1)  # (R, S, 6)
-
-    def through_sdf(r):  # sum over samples of dr/ds_i ds_i/dxi_i -> per sample (R, S, 6)
-        (d_sdf,) = torch.autograd.grad(r.sum(), lin.sdf, retain_graph=True, allow_unused=True)
-        if d_sdf is None:  # r does not depend on the SDF (colour with detached weights)
-            return torch.zeros_like(per_sample_s)
-        return d_sdf[..., None] * per_sample_s
-
-    rows = []
-    for r in lin.colour.unbind(-1):  # (R,) each: through the features and the SDF
-        grads = torch.autograd.grad(r.sum(), (lin.rho, lin.phi), retain_graph=True)
-        rows.append((torch.cat(grads, -1) + through_sdf(r)).sum(1))  # (R, 6)
-    rows.append(through_sdf(lin.depth).sum(1))  # depth's: through the SDF alone
-    per_ray = torch.stack(rows, 1).reshape(-1, 6)  # (R * 4, 6)
-    per_sample = through_sdf(lin.per_sample).reshape(-1, 6)  # (R * S, 6): a sample's own
-    return torch.cat([per_ray, per_sample])
-
-
-# %%
-def lm_step(J, r, damping):
-    """Levenberg-Marquardt's step (6,) for Jacobian J (M, 6) and residuals r (M,), or None when
-    the damped normal equations have no solution (no residual moves with the twist). A column
-    of zeros (a twist component nothing depends on) gets a floor on its damping and no step."""
-    H = J.T @ J
-    diagonal = H.diagonal()
-    floor = diagonal.max() * torch.finfo(H.dtype).eps
-    A = H + damping * torch.diag(diagonal.clamp(min=floor))
-    delta, info = torch.linalg.solve_ex(A, -J.T @ r)
-    if info.item() != 0 or not torch.isfinite(delta).all():
-        return None
-    return delta
-
-
-def shortened(delta, max_trans, max_rot):
-    """The step delta (6,) = (rho, phi), scaled down as a whole until it moves at most max_trans
-    (m) and turns at most max_rot (rad): a fixed cap, so no step leaps where the map was never
-    fitted."""
-    lengths = torch.stack([delta[:3].norm() / max_trans, delta[3:].norm() / max_rot])
-    return delta / lengths.max().clamp(min=1)
-
-
-# %%
-def draw_track_rays(cfg, colour, depth, frac, gen):
-    """track_pixels pixels uv (R, 2) with valid depth, track_edge clear of the border of a
-    frame (H, W, 3), (H, W) whose valid share there is frac, their measured rgb_m (R, 3) and
-    depth_m (R,), and their samples' depths z_vals (R, S)."""
-    e = cfg.track_edge // cfg.downscale
-    uv = sample_pixels((depth > 0)[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
-    rgb_m = colour[uv[:, 1], uv[:, 0]]  # (R, 3)
-    depth_m = depth[uv[:, 1], uv[:, 0]]  # (R,)
-    z_vals = sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
-                      halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=gen)  # (R, S)
-    return uv, rgb_m, depth_m, z_vals
-
-
-def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
-    """Levenberg-Marquardt on track_pixels pixels drawn once, and their samples: yields the pose
-    (4, 4) and its loss (), Eq. (11), at the start and after each of up to iters steps (a
-    refused step keeps the pose), stopping once a step is under lm_tol; nothing when no valid
-    depth lies clear of the border, or no drawn ray is seen.
-
-    The loss stays one function of the pose for the whole frame: the rays its terms see, the
-    depth outliers and so every residual's scale are fixed at the start pose. A step is kept
-    only if it lowers that loss and keeps lm_keep_seen of those rays' surface points inside
-    the bound (a step may not win by looking away from the map); it is shortened to the cap
-    (lm_max_trans, lm_max_rot) first, and refused when it cannot be solved."""
-    H, W = depth.shape
-    e = cfg.track_edge // cfg.downscale
-    frac = (depth[e:H - e, e:W - e] > 0).float().mean().item()
-    if not frac > 0:
-        return
-
-    model.requires_grad_(False)  # the map is frozen
-    try:
-        T = T_init
-        uv, rgb_m, depth_m, z_vals = draw_track_rays(cfg, colour, depth, frac, gen)
-        lin = linearise(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
-        masks = (lin.seen, lin.geo)  # fixed for the frame
-        n_seen = lin.seen.sum().item()
-        if not n_seen:
-            return
-
-        r = lin.residuals()
-        loss = r.square().sum()
-        J = None
-        yield T, loss
-
-        damping = cfg.lm_damping
-        for _ in range(iters):
-            if J is None:  # only for a step that will be taken: none after the last
-                J = jacobian(lin)
-            delta = lm_step(J, r, damping)
-            if delta is None:  # nothing to solve for: a refused step
-                damping = damping * 10
-                yield T, loss
-                continue
-
-            delta = shortened(delta, cfg.lm_max_trans, cfg.lm_max_rot)
-            T_new = orthonormalize(T @ se3_exp(delta))
-            trial = linearise(model, cfg, K, uv, T_new, z_vals, rgb_m, depth_m, masks)
-            r_new = trial.residuals()
-            loss_new = r_new.square().sum()
-            kept_in_bound = (trial.inside & lin.seen).sum().item()
-
-            if loss_new < loss and kept_in_bound >= cfg.lm_keep_seen * n_seen:  # kept
-                T = T_new
-                lin = trial
-                r = r_new
-                loss = loss_new
-                J = None
-                damping = damping / 10
-            else:  # refused: towards a short, scaled gradient step
-                damping = damping * 10
-            yield T, loss
-
-            if delta.abs().max() < cfg.lm_tol:
-                break
-    finally:
-        model.requires_grad_(True)
-
-
-# %%
-def track_lm(model, cfg, K, colour, depth, T_init, gen, iters):
-    """Tracking as track, by Levenberg-Marquardt (lm_steps) -> the last kept pose (4, 4), whose
-    loss is the lowest seen, and that loss; (T_init, None) when no valid depth lies clear of the
-    border."""
-    T = T_init
-    loss = None
-    for T, loss in lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):
-        pass
-    if loss is None:
-        return T_init, None
-    return T, loss.item()
-
-
-# %% [markdown]
-# `track` is what the loop calls: Adam's iterations keeping the lowest-loss pose seen (the
-# authors'), or Levenberg-Marquardt's last, by `tracker`. `track_iters` gives a frame its count:
-# the tracker's own (`track_iters` or `lm_iters`), `warmup_factor` times it for frames 1-3.
-
-
-# %%
-def track_iters(cfg, n):
-    """Tracking iterations of frame n (lm_iters with tracker = "lm"). Eq. (12) needs two earlier
-    poses, so frame 1 starts from frame 0's pose, and Adam's steps of about lr each cannot
-    cover a 2-3 cm move in track_iters: until the velocity prior rests on tracked motion,
-    frames get warmup_factor x more."""
-    iters = cfg.lm_iters if cfg.tracker == "lm" else cfg.track_iters
-    if 1 <= n <= cfg.warmup_frames:
-        return iters * cfg.warmup_factor
-    return iters
-
-
-def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
-    """Pose-only optimisation of one frame (H, W, 3), (H, W) on the frozen map, from T_init
-    (4, 4), for iters (default track_iters): the pose with the lowest loss seen (as the authors)
-    and that loss, or (T_init, None) when no valid depth lies clear of the border. With
-    tracker = "lm", Levenberg-Marquardt's pose and loss instead (track_lm, default lm_iters)."""
-    if cfg.tracker == "lm":
-        return track_lm(model, cfg, K, colour, depth, T_init, gen, iters or cfg.lm_iters)
-    if iters is None:
-        iters = cfg.track_iters
+def track(model, cfg, K, colour, depth, T_init, gen, n=0):
+    """Pose-only optimisation of frame n, (H, W, 3), (H, W), on the frozen map from T_init
+    (4, 4), for track_iters -> the pose with the lowest loss seen (as the authors), that loss
+    and the iterations run; (T_init, None, 0) when no valid depth lies clear of the border.
+    The paper's tracker runs every frame alike; n is for a tracker that does not."""
+    iters = cfg.track_iters
     best_loss = torch.tensor(float("inf"), device=depth.device)
     best_T = T_init
 
@@ -1290,8 +918,8 @@ def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
         n_steps += 1
 
     if not n_steps:
-        return T_init, None
-    return orthonormalize(best_T), best_loss.item()
+        return T_init, None, 0
+    return orthonormalize(best_T), best_loss.item(), n_steps
 
 
 # %% [markdown]
@@ -1484,10 +1112,11 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
 
 # %%
 class Step(NamedTuple):
-    """What the loop reports for a frame: its pose (4, 4), the tracking and mapping losses
-    (None: not run), the seconds each took, after a mapping every keyframe's pose as the
-    windows have refined it so far, {frame number: (4, 4)} (None: not mapped), and why the
-    frame was not tracked (untracked's reason; "" when it was, or for frame 0)."""
+    """What the loop reports for a frame: its pose (4, 4), as tracked (a keyframe's after its
+    own window), the tracking and mapping losses (None: not run), the seconds each took, after
+    a mapping every keyframe's pose as the windows have refined it so far, {frame number:
+    (4, 4)} (None: not mapped), why the frame was not tracked (untracked's reason; "" when it
+    was, or for frame 0), and the tracker's iterations."""
     pose: torch.Tensor
     track_loss: float
     map_loss: float
@@ -1495,14 +1124,16 @@ class Step(NamedTuple):
     map_s: float
     keyframes: dict = None
     untracked: str = ""
+    track_iters: int = 0
 
 
-def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
+def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker=track):
     """Track every frame (colour (H, W, 3), depth (H, W) from `frames`) from its constant-
     velocity guess, and map every map_every-th (and the last) over a co-visible window, keeping
     it as a keyframe. Frame 0 takes pose T0, the map's origin. A frame that cannot be tracked
     (untracked) keeps its guess, and the next starts there, without Eq. (12)'s velocity: it
-    rests on two poses, and one was not tracked. Yields a Step a frame."""
+    rests on two poses, and one was not tracked. `tracker` is called as `track` is. Yields a
+    Step a frame."""
     poses = []
     keyframes = []
     why = ""
@@ -1510,12 +1141,13 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
         t0 = time.perf_counter()
         T = T0
         track_loss = None
+        iters = 0
         if n > 0:
             T = initial_pose(poses[-1:] if why else poses)  # why: the last frame's
             why = untracked(model.geo.bound, cfg, K, depth, T)
 
         if n > 0 and not why:
-            T, track_loss = track(model, cfg, K, colour, depth, T, gen, track_iters(cfg, n))
+            T, track_loss, iters = tracker(model, cfg, K, colour, depth, T, gen, n)
             if track_loss is None:  # none of the drawn rays was seen
                 why = "out of bound"
 
@@ -1529,56 +1161,8 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
             refined = {kf.n: kf.c2w for kf in keyframes}
 
         poses.append(T)
-        yield Step(T, track_loss, map_loss, t1 - t0, time.perf_counter() - t1, refined, why)
-
-
-# %% [markdown]
-# The windows go on refining keyframe poses long after each frame was tracked, so the trajectory
-# a run ends with is not the one it tracked: each keyframe takes its last refined pose (the
-# evaluated trajectory of ESLAM, NICE-SLAM and the authors holds the keyframes' refined poses).
-# Every other frame (ours) is carried with the keyframes on either side, keeping its pose
-# relative to each as tracking left it, $\mathbf{T}_k' \mathbf{T}_k^{-1} \mathbf{T}_n$, and takes
-# the blend of the two poses by nearness in frames: frame 5, a quarter of the way from keyframe 4
-# to keyframe 8, takes three quarters of the pose carried with 4 and a quarter of that with 8.
-# Carried with the keyframe before it alone (this file's earlier rule), a frame takes all of that
-# keyframe's correction, which mends the keyframe's own error and not the frame's: on fr1/rpy's
-# frames 361-481 that made the final trajectory worse than the tracked one (README, Departures).
-
-
-# %%
-def blend_poses(A, B, w):
-    """The pose w of the way from A to B (4, 4), numpy: the position along the line between
-    them, the rotation along the shortest arc (slerp)."""
-    start = Rotation.from_matrix(A[:3, :3])
-    turn = (start.inv() * Rotation.from_matrix(B[:3, :3])).as_rotvec()  # A to B, in A's axes
-    T = np.eye(4)
-    T[:3, :3] = (start * Rotation.from_rotvec(w * turn)).as_matrix()
-    T[:3, 3] = (1 - w) * A[:3, 3] + w * B[:3, 3]
-    return T
-
-
-def final_trajectory(tracked, keyframes):
-    """The run's final poses (N, 4, 4) from those as tracked (N, 4, 4), numpy, and the keyframes'
-    last poses {frame number: (4, 4)}: a keyframe's refined pose; another frame's tracked pose
-    carried with each keyframe k on either side, T_k' T_k^-1 T_n, and blended by nearness in
-    frames (with no keyframe after it, carried with the one before; before any: as is)."""
-    final = tracked.copy()
-    ids = sorted(keyframes)
-    for n in range(len(tracked)):
-        before = [k for k in ids if k <= n]
-        after = [k for k in ids if k > n]
-        if not before:
-            continue
-        a = before[-1]
-        if a == n:  # a keyframe
-            final[n] = keyframes[n]
-            continue
-        final[n] = keyframes[a] @ np.linalg.inv(tracked[a]) @ tracked[n]
-        if after:
-            b = after[0]
-            with_b = keyframes[b] @ np.linalg.inv(tracked[b]) @ tracked[n]
-            final[n] = blend_poses(final[n], with_b, (n - a) / (b - a))
-    return final
+        map_s = time.perf_counter() - t1
+        yield Step(T, track_loss, map_loss, t1 - t0, map_s, refined, why, iters)
 
 
 # %% [markdown]
@@ -1688,6 +1272,8 @@ class Scene(NamedTuple):
     gt_mesh: str = None
     crop: int = 0
     downscale: int = 1
+    path: str = ""  # the scene's folder
+    tools: dict = None  # the tools' settings in data/, from scene.json: {tool: {name: value}}
 
 
 # %%
@@ -1730,8 +1316,9 @@ def read_meta(path):
         raise InputError(f"{path}: not JSON, or 'bound' is not [[xmin, xmax], [ymin, ymax], "
                          f"[zmin, zmax]] ({e})") from None
 
-    extra = sorted(set(meta) - {*REPLICA_CAMERA, "bound", "config"})
-    need(not extra, f"{path}: keys are {list(REPLICA_CAMERA)}, 'bound' and 'config', not {extra}")
+    extra = sorted(set(meta) - {*REPLICA_CAMERA, "bound", "config", "tools"})
+    need(not extra, f"{path}: keys are {list(REPLICA_CAMERA)}, 'bound', 'config' and 'tools', "
+         f"not {extra}")
     return meta
 
 
@@ -1767,6 +1354,8 @@ def load_scene(path):
         bound=meta.get("bound"),
         config=meta.get("config", {}),
         gt_mesh=mesh if os.path.exists(mesh) else None,
+        path=path,
+        tools=meta.get("tools", {}),
     )
 
 
@@ -1932,8 +1521,10 @@ STEPS_HEADER = "# frame track_loss track_ms map_loss map_ms dist_cm\n"
 # ## Running a scene
 #
 # `run` is the loop with what a user needs around it: the device, the model, a line printed a
-# frame, `traj_tracked.txt` and `steps.txt` written frame by frame, so an interrupted run keeps
-# what it did, and when the loop ends `traj_est.txt`, the final trajectory.
+# frame, and `traj_est.txt` and `steps.txt` written frame by frame, so that an interrupted run
+# keeps what it did. The trajectory is the authors' evaluated one: each frame as tracked, a
+# keyframe's pose after its own window (later windows refine the keyframes' poses, which go to
+# `map.pt`, not to the trajectory).
 
 
 # %%
@@ -2023,11 +1614,9 @@ def speed_metrics(cfg, steps, wall):
     track_s = sum(step.track_s for step in steps)
     map_s = sum(step.map_s for step in steps)
 
-    track_n = 0
+    track_n = sum(step.track_iters for step in steps)
     map_n = 0
     for n, step in enumerate(steps):
-        if step.track_loss is not None:
-            track_n += track_iters(cfg, n)
         if step.map_loss is not None:
             map_n += cfg.map_iters_first if n == 0 else cfg.map_iters
 
@@ -2039,12 +1628,21 @@ def speed_metrics(cfg, steps, wall):
     }
 
 
+class Run(NamedTuple):
+    """What run returns: the metrics (dict), the model, the poses as tracked (N, 4, 4), numpy,
+    and the keyframes' poses as the windows left them, {frame number: (4, 4)}."""
+    metrics: dict
+    model: nn.Module
+    poses: np.ndarray
+    keyframes: dict
+
+
 # %%
-def run(cfg, scene, out_dir, log=print):
-    """The SLAM loop over a prepared scene, writing traj_tracked.txt and steps.txt (a line a
-    frame, flushed: an interrupted run keeps what it did), printing a line a frame, and at the
-    end traj_est.txt, the final trajectory. Returns the metrics dict (the ATE of the final
-    trajectory, and as tracked), the model and the final poses (N, 4, 4)."""
+def run(cfg, scene, out_dir, log=print, tracker=track):
+    """The SLAM loop over a prepared scene, tracking with `tracker` (the paper's by default),
+    writing traj_est.txt and steps.txt (a line a frame, flushed: an interrupted run keeps what
+    it did) and printing a line a frame -> Run, its metrics with the ATE where there is
+    ground truth."""
     device = pick_device(cfg.device)
     ids = frame_ids(cfg, scene)
     torch.manual_seed(cfg.seed)  # the decoders' initialisation
@@ -2060,7 +1658,7 @@ def run(cfg, scene, out_dir, log=print):
     T0 = torch.tensor(T0, dtype=torch.float32, device=device)
     frames = device_frames(scene, ids, device)
     steps = slam(model, cfg, scene.K, frames, T0, gen, n_frames=len(ids),
-                 depth_scale=scene.depth_scale)
+                 depth_scale=scene.depth_scale, tracker=tracker)
 
     tracked = []
     done = []
@@ -2069,7 +1667,7 @@ def run(cfg, scene, out_dir, log=print):
     start = time.perf_counter()
 
     os.makedirs(out_dir, exist_ok=True)
-    traj = open(os.path.join(out_dir, "traj_tracked.txt"), "w")
+    traj = open(os.path.join(out_dir, "traj_est.txt"), "w")
     lines = open(os.path.join(out_dir, "steps.txt"), "w")
     lines.write(STEPS_HEADER)
     with traj, lines:
@@ -2097,17 +1695,12 @@ def run(cfg, scene, out_dir, log=print):
 
     tracked = np.stack(tracked)
     refined = {n: T.cpu().double().numpy() for n, T in keyframes.items()}
-    est = final_trajectory(tracked, refined)
-    write_traj(os.path.join(out_dir, "traj_est.txt"), scene, ids, est)
-
     metrics = {"n_frames": len(ids), "n_params": n_params, "n_params_2e20": n_params / 2 ** 20}
     metrics.update(speed_metrics(cfg, done, time.perf_counter() - start))
     if gt is not None:  # traj_gt.txt and the ATE over the frames with finite ground truth
         ok = write_traj_gt(os.path.join(out_dir, "traj_gt.txt"), scene, ids)
-        metrics.update(ate(est[ok, :3, 3], gt[ok, :3, 3]))
-        as_tracked = ate(tracked[ok, :3, 3], gt[ok, :3, 3])
-        metrics.update({f"tracked_{k}": v for k, v in as_tracked.items()})
-    return metrics, model, est
+        metrics.update(ate(tracked[ok, :3, 3], gt[ok, :3, 3]))
+    return Run(metrics, model, tracked, refined)
 
 
 # %% [markdown]
@@ -2116,17 +1709,18 @@ def run(cfg, scene, out_dir, log=print):
 # One flag a `Config` field, its comment as the help; `scene.json`'s `config` sets fields, flags
 # override that. `main` runs a scene and writes the metrics and the map, from which
 # `data/evaluate.py` reconstructs, evaluates and draws; bad input exits with status 2 and one
-# line. The last cell runs `main` only when Python runs this file as a program, not when a
-# notebook kernel runs the cells.
+# line. A tool beside this file (`data/lm_tracker.py`) adds its own settings' flags to the same
+# parser and runs the same loop with its tracker. The last cell runs `main` only when Python
+# runs this file as a program, not when a notebook kernel runs the cells.
 
 
 # %%
-def field_notes():
-    """Each Config field's comment and section (the `# -- section (sources)` line above it), for
-    its flag's help -> two dicts by field name; {} where the source is not at hand (a cell
-    pasted into a notebook, or a class made by exec)."""
+def field_notes(cls):
+    """Each field's comment and section (the `# -- section (sources)` line above it) of the
+    dataclass cls, for its flag's help -> two dicts by field name; {} where the source is not at
+    hand (a cell pasted into a notebook, or a class made by exec)."""
     try:
-        source = inspect.getsource(Config)
+        source = inspect.getsource(cls)
     except (OSError, TypeError):
         return {}, {}
 
@@ -2161,20 +1755,12 @@ def flag_kwargs(default):
     return {"type": type(default)}
 
 
-def build_parser():
-    """--scene, --out, and one flag per Config field with its comment as help, in a group for
-    each of Config's sections."""
-    ap = argparse.ArgumentParser(
-        description="DF-SLAM, one file: track and map an RGB-D scene.",
-        usage="%(prog)s --scene DIR [--out DIR] [the flags below, each a Config field]",
-    )
-
-    ap.add_argument("--scene", required=True, help="scene folder (results/, scene.json, ...)")
-    ap.add_argument("--out", help="output folder (default out/<scene name>)")
-
-    notes, sections = field_notes()
+def add_flags(ap, cls):
+    """One flag per field of the dataclass cls, its comment as help, in a group for each of its
+    sections."""
+    notes, sections = field_notes(cls)
     groups = {}
-    for f in dataclasses.fields(Config):
+    for f in dataclasses.fields(cls):
         title = sections.get(f.name) or "settings"
         if title not in groups:
             groups[title] = ap.add_argument_group(title)
@@ -2185,6 +1771,18 @@ def build_parser():
             help=f"{notes.get(f.name, '')} [default {f.default}]",
             **flag_kwargs(f.default),
         )
+
+
+def build_parser(description="DF-SLAM, one file: track and map an RGB-D scene."):
+    """--scene, --out, and one flag per Config field (add_flags)."""
+    ap = argparse.ArgumentParser(
+        description=description,
+        usage="%(prog)s --scene DIR [--out DIR] [the flags below, each a setting]",
+    )
+
+    ap.add_argument("--scene", required=True, help="scene folder (results/, scene.json, ...)")
+    ap.add_argument("--out", help="output folder (default out/<scene name>)")
+    add_flags(ap, Config)
     return ap
 
 
@@ -2201,32 +1799,38 @@ def field_value(default, value):
     return value
 
 
-def as_config(values, source="config"):
-    """A Config from a dict of field values (see field_value)."""
-    defaults = {f.name: f.default for f in dataclasses.fields(Config)}
+def as_settings(cls, values, source):
+    """An instance of the frozen dataclass cls from a dict of field values (see field_value)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - set(defaults))
-    need(not unknown, f"{source}: unknown config key(s) {unknown}")
+    need(not unknown, f"{source}: unknown key(s) {unknown} (from another version of the code? "
+         f"then run the scene again)")
 
     try:
         fields = {k: field_value(defaults[k], v) for k, v in values.items()}
-        cfg = Config(**fields)
+        return cls(**fields)
     except (TypeError, ValueError) as e:
         raise InputError(f"{source}: {e}") from None
 
+
+def as_config(values, source="config"):
+    """A Config from a dict of field values (see field_value)."""
+    cfg = as_settings(Config, values, source)
     need(len(cfg.basis_dims) == len(cfg.basis_resos) == len(cfg.freq_bands),
          f"{source}: basis_dims, basis_resos and freq_bands: one value a level")
-    need(cfg.tracker in ("adam", "lm"), f"{source}: tracker is 'adam' or 'lm', not {cfg.tracker!r}")
-    need(len(cfg.depth_noise) == 3 and cfg.depth_noise[0] > 0,
-         f"{source}: depth_noise is three numbers a b c, sigma = a + b (D - c)^2, a > 0")
     return cfg
 
 
-def save_map(path, model, cfg, est):
-    """map.pt: the map and decoders (state_dict), the poses est (N, 4, 4) and the run's Config,
-    as plain tensors and a string, so torch.load(path, weights_only=True) reads it."""
+def save_map(path, cfg, result):
+    """map.pt: the map and decoders (state_dict), the poses as tracked (N, 4, 4), the keyframes'
+    frame numbers (K,) and refined poses (K, 4, 4), and the run's Config, as plain tensors and a
+    string, so torch.load(path, weights_only=True) reads it. result: run's Run."""
+    ids = sorted(result.keyframes)
     saved = {
-        "state": model.state_dict(),
-        "poses": torch.as_tensor(est),
+        "state": result.model.state_dict(),
+        "poses": torch.as_tensor(result.poses),
+        "keyframe_ids": torch.tensor(ids, dtype=torch.long),
+        "keyframe_poses": torch.as_tensor(np.array([result.keyframes[k] for k in ids])),
         "config": json.dumps(dataclasses.asdict(cfg)),
     }
     torch.save(saved, path)
@@ -2237,7 +1841,7 @@ def load_map(path, device=None):
     (None: the run's own, cfg.device), with the lookup a run there uses (scene_model)."""
     saved = torch.load(path, map_location="cpu", weights_only=True)
 
-    cfg = as_config(json.loads(saved["config"]))
+    cfg = as_config(json.loads(saved["config"]), f"{path}: its config")
     model = scene_model(cfg, saved["state"]["geo.bound"], pick_device(device or cfg.device))
     model.load_state_dict(saved["state"])
     return model, cfg, saved["poses"].numpy()
@@ -2245,8 +1849,8 @@ def load_map(path, device=None):
 
 # %%
 def summary(m, name, out):
-    """The closing lines: the ATE of the final trajectory and as tracked (with ground truth),
-    then speed and size, and where the mesh, the re-rendered views and the figures come from."""
+    """The closing lines: the ATE (with ground truth), then speed and size, and where the mesh,
+    the re-rendered views and the figures come from."""
     speed = (f"  tracking {m['track_ms_per_iter']:.1f} ms/iter, mapping "
              f"{m['map_ms_per_iter']:.1f} ms/iter, {m['fps']:.2f} frames/s, "
              f"{m['wall_s']:.1f} s the loop")
@@ -2255,8 +1859,7 @@ def summary(m, name, out):
 
     lines = ["", speed, size]
     if "ate_rmse_cm" in m:
-        ate_line = (f"  {name}: ATE RMSE {m['ate_rmse_cm']:.3f} cm (traj_est.txt, the final "
-                    f"trajectory); as tracked {m['tracked_ate_rmse_cm']:.3f} cm")
+        ate_line = f"  {name}: ATE RMSE {m['ate_rmse_cm']:.3f} cm (traj_est.txt, as tracked)"
         lines.insert(1, ate_line)
     lines.append(f"  written to {out}/; the mesh, re-rendered views and figures: "
                  f"python data/evaluate.py {out}")
@@ -2269,22 +1872,37 @@ def write_json(path, value):
         json.dump(value, f, indent=1)
 
 
-def main(argv=None):
-    args = vars(build_parser().parse_args(argv))
+# %%
+def open_run(args):
+    """The parsed flags (a dict: scene, out, Config fields) -> the run's Config, its prepared
+    Scene and its output folder, made."""
     scene_dir = args.pop("scene")
     out = args.pop("out", None)
-    try:
-        scene = load_scene(scene_dir)
-        cfg = as_config({**scene.config, **args}, f"{scene_dir}/scene.json")
-        scene = prepare_scene(scene, cfg)
-        out = out or os.path.join("out", scene.name)
-        os.makedirs(out, exist_ok=True)
-        write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    scene = load_scene(scene_dir)
+    cfg = as_config({**scene.config, **args}, f"{scene_dir}/scene.json")
+    scene = prepare_scene(scene, cfg)
+    out = out or os.path.join("out", scene.name)
+    os.makedirs(out, exist_ok=True)
+    return cfg, scene, out
 
-        m, model, est = run(cfg, scene, out)
-        m["scene"] = os.path.abspath(scene_dir)  # for the tools in data/
-        write_json(os.path.join(out, "metrics.json"), m)
-        save_map(os.path.join(out, "map.pt"), model, cfg, est)
+
+def run_and_save(cfg, scene, out, tracker=track, tools=None):
+    """config.json (cfg, and the settings of the tools that run, {name: dict}), then run, then
+    metrics.json and map.pt -> the metrics."""
+    write_json(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "tools": tools or {}})
+    result = run(cfg, scene, out, tracker=tracker)
+
+    result.metrics["scene"] = os.path.abspath(scene.path)  # for the tools in data/
+    write_json(os.path.join(out, "metrics.json"), result.metrics)
+    save_map(os.path.join(out, "map.pt"), cfg, result)
+    return result.metrics
+
+
+def main(argv=None):
+    args = vars(build_parser().parse_args(argv))
+    try:
+        cfg, scene, out = open_run(args)
+        m = run_and_save(cfg, scene, out)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
+import blend  # noqa: E402  (beside this file)
 import figures  # noqa: E402  (beside this file)
 import reconstruct  # noqa: E402  (beside this file)
 
@@ -89,14 +90,14 @@ def ground_truth(run, gt_mesh=None):
     return (verts[used], faces), ""
 
 
-def mesh_scores(run_dir, cfg, gt):
+def mesh_scores(run_dir, run, gt):
     """Accuracy, completion and completion ratio of the run's mesh.ply against the culled
     ground truth gt (verts, faces) -> a dict."""
     path = os.path.join(run_dir, "mesh.ply")
     rec_verts, rec_faces, _ = reconstruct.read_ply(path)
     need(len(rec_faces), f"{path}: no faces (the map holds no surface)")
-    return mesh_metrics((rec_verts, rec_faces), gt, cfg.mesh_samples, cfg.seed,
-                        cfg.comp_threshold)
+    return mesh_metrics((rec_verts, rec_faces), gt, run.ev.mesh_samples, run.cfg.seed,
+                        run.ev.comp_threshold)
 
 
 def table_row(name, m):
@@ -108,32 +109,34 @@ def table_row(name, m):
     return header + "\n" + row
 
 
-def evaluate(run_dir, gt_mesh=None, device=None):
-    """Reconstruct, score and draw the run in run_dir, adding each number to its metrics.json
-    as it is known -> the metrics, the figures drawn, and why the mesh was not scored ("")."""
-    run = reconstruct.open_scene(run_dir)
+def evaluate(run_dir, gt_mesh=None, device=None, flags=None):
+    """Reconstruct, score and draw the run in run_dir by the evaluation's settings (the
+    scene's, then flags, a dict), adding each number to its metrics.json as it is known, and
+    our blended trajectory beside the run's (data/blend.py) -> the metrics, the figures drawn,
+    and why the mesh was not scored ("")."""
+    run = reconstruct.open_scene(run_dir, flags)
     gt, why = ground_truth(run, gt_mesh)  # first: a bad mesh stops it before the work
     model, est = reconstruct.open_map(run_dir, device)
 
-    shown = reconstruct.shown_views(run.cfg, len(run.ids))
+    shown = reconstruct.shown_views(run.ev, len(run.ids))
     views, pictures = reconstruct.reconstruct(run_dir, run, model, est, shown)
-    figures.write_views(pictures, run.cfg, run_dir)
+    figures.write_views(pictures, run.cfg, run_dir, run.ev.picture_dpi)
     metrics = reconstruct.add_metrics(run_dir, views)
 
     if gt is not None:
-        metrics = reconstruct.add_metrics(run_dir, mesh_scores(run_dir, run.cfg, gt))
+        metrics = reconstruct.add_metrics(run_dir, mesh_scores(run_dir, run, gt))
     drawn = figures.write_all(run_dir, model, run, est)
+    metrics = blend.blend_run(run_dir)
     return metrics, drawn, why
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("run", help="the folder dfslam.py wrote (out/<scene name>)")
+    ap = reconstruct.run_parser(__doc__.split("\n")[0])
     ap.add_argument("--gt-mesh", help="ground-truth mesh (default: the scene's mesh_gt.ply)")
-    ap.add_argument("--device", help="where to render (default: the run's own)")
     args = ap.parse_args(argv)
     try:
-        metrics, drawn, why = evaluate(args.run, args.gt_mesh, args.device)
+        flags = reconstruct.eval_flags(args)
+        metrics, drawn, why = evaluate(args.run, args.gt_mesh, args.device, flags)
     except dfslam.InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -28,6 +28,7 @@ from matplotlib.figure import Figure
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
+import lm_tracker  # noqa: E402  (beside this file: our tracker, drawn beside the paper's)
 import reconstruct  # noqa: E402  (beside this file: the run's folder, the PLY reader)
 
 
@@ -339,12 +340,12 @@ def draw_factor_slice(g):
 
 
 # %%
-def figure_of_grids(model, cfg, scene, ids, est):
+def figure_of_grids(model, scene, ids, est, every):
     """The factor-grid figure on a slice through the objects: at the height of most upright
-    surface in every eval_every-th view (at its estimated pose)."""
+    surface in every every-th view (at its estimated pose)."""
     axis = up_axis(est)
     heights = []
-    for n in range(0, len(ids), cfg.eval_every):
+    for n in range(0, len(ids), every):
         depth = dfslam.read_frame(scene, ids[n])[1]
         c2w = torch.tensor(est[n], dtype=torch.float32)
         heights.append(upright_heights(depth, c2w, scene.K, axis).numpy())
@@ -531,13 +532,12 @@ def pose_error(T, gt):
     return trans_cm, math.degrees(math.acos(np.clip(cos, -1, 1)))
 
 
-def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed):
-    """Track frame (colour, depth) from each of starts (a dict: name -> (4, 4)) for iters with
-    cfg's tracker, the generator seeded alike each time -> TrackTrace, the poses after 0, 1, 2
-    ... steps (rows padded with nan where Levenberg-Marquardt stopped early); gt (4, 4) numpy
-    or None."""
+def tracking_trace(model, cfg, K, frame, starts, gt, *, iters, seed, steps_of):
+    """Track frame (colour, depth) from each of starts (a dict: name -> (4, 4)) for iters by
+    steps_of (dfslam.track_steps, or a function called as it is), the generator seeded alike
+    each time -> TrackTrace, the poses after 0, 1, 2 ... steps (rows padded with nan where
+    Levenberg-Marquardt stopped early); gt (4, 4) numpy or None."""
     colour, depth = frame
-    steps_of = dfslam.lm_steps if cfg.tracker == "lm" else dfslam.track_steps
     rows = []
     for T_init in starts.values():
         gen = torch.Generator(depth.device).manual_seed(seed)
@@ -622,10 +622,10 @@ def draw_tracking(t, title, budgets):
     return fig
 
 
-def figure_of_tracking(model, cfg, scene, ids, est, n):
-    """Frame ids[n] tracked again on the final map by Adam and by Levenberg-Marquardt, each
-    from Eq. (12)'s guess and from the previous pose, for 1.5 x its budget in the run's
-    settings; None before the third frame, or for a frame that cannot be tracked (untracked)."""
+def figure_of_tracking(model, cfg, scene, ids, est, n, lm):
+    """Frame ids[n] tracked again on the final map by Adam and by Levenberg-Marquardt (ours, by
+    lm's settings), each from Eq. (12)'s guess and from the previous pose, for 1.5 x its budget;
+    None before the third frame, or for a frame that cannot be tracked (untracked)."""
     if n < 2:
         return None
 
@@ -648,18 +648,23 @@ def figure_of_tracking(model, cfg, scene, ids, est, n):
     if truth is not None and not np.isfinite(truth).all():
         truth = None  # no ground truth for this frame
 
+    def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):  # as track_steps is called
+        return lm_tracker.lm_steps(model, cfg, lm, K, colour, depth, T_init, gen, iters)
+
+    trackers = [
+        ("Adam", dfslam.track_steps, cfg.track_iters),
+        ("Levenberg-Marquardt", lm_steps, lm_tracker.frame_iters(lm, lm.lm_iters, n)),
+    ]
     traces = []
     budgets = {}
-    for name, tracker in (("Adam", "adam"), ("Levenberg-Marquardt", "lm")):
-        c = dataclasses.replace(cfg, tracker=tracker)
-        budget = dfslam.track_iters(c, n)
+    for name, steps_of, budget in trackers:
         iters = budget + budget // 2  # past the budget: does either start still improve?
         named = {f"{name}, from {k}": T for k, T in starts.items()}
-        trace = tracking_trace(model, c, scene.K, frame, named, truth, iters=iters,
-                               seed=cfg.seed)
+        trace = tracking_trace(model, cfg, scene.K, frame, named, truth, iters=iters,
+                               seed=cfg.seed, steps_of=steps_of)
         traces.append(trace)
         # Adam's last iteration moves a pose it never evaluates; LM evaluates each step.
-        steps = budget - 1 if tracker == "adam" else budget
+        steps = budget - 1 if steps_of is dfslam.track_steps else budget
         budgets[f"{name}: the budget's {steps} steps"] = steps
 
     title = f"Tracking (Eq. 11-12): frame {ids[n]} again on the final map"
@@ -955,12 +960,12 @@ def figure_of_trajectory(scene, ids, est):
     return draw_trajectory(est[ok, :3, 3], gt_t, up_axis(est))
 
 
-def write_views(pictures, cfg, out_dir):
+def write_views(pictures, cfg, out_dir, dpi=reconstruct.EvalConfig.picture_dpi):
     """view_NNNNNN.png in out_dir for each re-rendered view's images {frame number: (colour,
     rgb, depth, d_hat)} (reconstruct.rerender_views')."""
     for frame, images in pictures.items():
         fig = draw_view(*images, cfg.tr, frame)
-        save_figure(fig, os.path.join(out_dir, f"view_{frame:06d}.png"), cfg.picture_dpi)
+        save_figure(fig, os.path.join(out_dir, f"view_{frame:06d}.png"), dpi)
 
 
 def middle_frame(scene, ids):
@@ -978,16 +983,18 @@ def middle_frame(scene, ids):
     return 0
 
 
-def write_figures(model, cfg, scene, ids, est, out_dir):
+def write_figures(model, cfg, scene, ids, est, out_dir, ev=reconstruct.EvalConfig(),
+                  lm=lm_tracker.LMConfig()):
     """The six figures of the run in out_dir (its map, poses est (N, 4, 4) of frames ids, and
-    steps.txt) as figures/NAME.png -> the names drawn. The map is read, never changed."""
+    steps.txt) as figures/NAME.png, by the evaluation's settings ev and our tracker's lm -> the
+    names drawn. The map is read, never changed."""
     steps = read_steps(os.path.join(out_dir, "steps.txt"))
     n = middle_frame(scene, ids)  # the ray's and the tracked frame
 
     figures = {
-        "factor_grids": figure_of_grids(model, cfg, scene, ids, est),
+        "factor_grids": figure_of_grids(model, scene, ids, est, ev.eval_every),
         "ray": figure_of_ray(model, cfg, scene, ids, est, n),
-        "tracking": figure_of_tracking(model, cfg, scene, ids, est, n),
+        "tracking": figure_of_tracking(model, cfg, scene, ids, est, n, lm),
         "window": figure_of_window(cfg, scene, ids, est, steps),
         "glance": figure_of_glance(scene, ids, est, steps),
         "model_size": figure_of_model_size(cfg, scene.bound),
@@ -995,27 +1002,26 @@ def write_figures(model, cfg, scene, ids, est, out_dir):
 
     drawn = {name: fig for name, fig in figures.items() if fig is not None}
     for name, fig in drawn.items():
-        save_figure(fig, os.path.join(out_dir, "figures", f"{name}.png"), cfg.picture_dpi)
+        save_figure(fig, os.path.join(out_dir, "figures", f"{name}.png"), ev.picture_dpi)
     return list(drawn)
 
 
 def write_all(run_dir, model, run, est):
     """The six figures and trajectory.png of the run in run_dir (reconstruct.open_scene's run,
     its map and poses) -> the names drawn."""
-    drawn = write_figures(model, run.cfg, run.scene, run.ids, est, run_dir)
+    lm = dfslam.as_settings(lm_tracker.LMConfig, run.tools.get("lm_tracker", {}),
+                            f"{run_dir}/config.json: lm_tracker's settings")
+    drawn = write_figures(model, run.cfg, run.scene, run.ids, est, run_dir, run.ev, lm)
     fig = figure_of_trajectory(run.scene, run.ids, est)
     if fig is not None:
-        save_figure(fig, os.path.join(run_dir, "trajectory.png"), run.cfg.picture_dpi)
+        save_figure(fig, os.path.join(run_dir, "trajectory.png"), run.ev.picture_dpi)
     return drawn
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("run", help="the folder dfslam.py wrote (out/<scene name>)")
-    ap.add_argument("--device", help="where to compute (default: the run's own)")
-    args = ap.parse_args(argv)
+    args = reconstruct.run_parser(__doc__.split("\n")[0]).parse_args(argv)
     try:
-        run = reconstruct.open_scene(args.run)
+        run = reconstruct.open_scene(args.run, reconstruct.eval_flags(args))
         model, est = reconstruct.open_map(args.run, args.device)
         drawn = write_all(args.run, model, run, est)
     except dfslam.InputError as e:

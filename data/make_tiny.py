@@ -62,8 +62,8 @@ CPU_CONFIG = {
     "map_iters": 15,
     "map_iters_first": 60,
     "map_window": 8,
-    "mesh_voxel": 0.02,
 }
+CPU_TOOLS = {"evaluate": {"mesh_voxel": 0.02}}  # the settings of the tools in data/
 
 PHOTOS = (  # scikit-image's bundled photographs
     "astronaut",
@@ -510,6 +510,7 @@ def main(argv=None):
     }
     if not a.paper_settings:
         scene["config"] = CPU_CONFIG
+        scene["tools"] = CPU_TOOLS
     with open(os.path.join(a.out, "scene.json"), "w") as f:
         json.dump(scene, f, indent=1)
     verts, faces = gt_mesh(obj, bound, a.gt_voxel)

@@ -51,8 +51,8 @@ CONFIG = dict(
     track_lr_trans=0.0005,
     track_lr_rot=0.005,
     crop_edge=10,
-    mesh_voxel=0.02,
 )
+TOOLS = {"evaluate": {"mesh_voxel": 0.02}}  # the authors' ScanNet meshes, at 2 cm
 PER_SCENE = {  # authors' per-scene configs: SDF-centre weight, and what else differs
     "scene0000": dict(sdf_centre=250.0, tr=0.04),
     "scene0059": dict(sdf_centre=250.0, map_tail=50.0),
@@ -219,7 +219,7 @@ def convert(argv):
         poses = export.poses[start:stop]
     name = os.path.basename(os.path.normpath(args.src))
     write_scene(args.dst, dict(camera, depth_scale=DEPTH_SCALE), scene_config(name),
-                export.ids[start:stop], poses, bound)
+                export.ids[start:stop], poses, bound, TOOLS)
 
 
 if __name__ == "__main__":

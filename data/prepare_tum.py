@@ -25,8 +25,9 @@ world). What it does:
   sequence; without ground truth none is written and dfslam.py estimates one from frame 0, which
   a camera that turns away soon leaves (fr1/rpy: 64 % of frame 36's surface lies outside it);
 - scene.json gets the camera and the paper's TUM settings (15 tracking / 30 mapping iterations),
-  the authors' where the paper is silent, per sequence where they differ (the SDF-centre weight),
-  and the Kinect's depth noise for the tracker to weigh rays by (ours).
+  the authors' where the paper is silent, per sequence where they differ (the SDF-centre weight);
+  our data/lm_tracker.py can weigh rays by the Kinect's depth noise (--depth-noise 0.0012 0.0019
+  0.4), not on by default.
 
 The lens's resampling is built once per sequence and frames are written on every core: the 723
 frames of fr1/rpy convert in 32 s on a 2-core AMD EPYC VM.
@@ -56,11 +57,6 @@ CAMERAS = {
     "freiburg3": ((535.4, 539.2, 320.1, 247.6), None),  # fr3 images come undistorted
 }
 
-# Kinect's depth noise, sigma = 1.2 mm + 1.9 mm (z/m - 0.4)^2 (Nguyen et al., 3DIMPVT 2012): the
-# tracker weighs each ray by 1 / sigma^2 (dfslam.py's depth_noise). fr1/rpy, frames 0-120, seeds
-# 0-2: see the README.
-KINECT_NOISE = (0.0012, 0.0019, 0.4)
-
 # The paper's TUM iterations; the rest from the authors' configs (lr_R 0.0025 on a quaternion is
 # about 0.005 rad); their SDF-centre weight differs per sequence: fr1 6000, fr2 250, fr3 2000.
 CONFIG = dict(
@@ -72,7 +68,6 @@ CONFIG = dict(
     track_lr_rot=0.005,
     map_lr_grid=0.005,
     crop_edge=8,
-    depth_noise=KINECT_NOISE,
 )
 SDF_CENTRE = {"freiburg1": 6000.0, "freiburg2": 250.0, "freiburg3": 2000.0}
 MESH_VOXEL = {"freiburg2": 0.02}  # authors: fr2 meshes at 2 cm, the others at 1 cm
@@ -349,8 +344,8 @@ def write_frames(dst, sequence, camera):
 
 
 def scene_config(freiburg):
-    """CONFIG with the sequence's mesh voxel and, for freiburg1/2/3, its SDF-centre weight."""
-    config = dict(CONFIG, mesh_voxel=MESH_VOXEL.get(freiburg, 0.01))
+    """CONFIG with, for freiburg1/2/3, the sequence's SDF-centre weight."""
+    config = dict(CONFIG)
     if freiburg:
         centre = {"sdf_centre": SDF_CENTRE[freiburg]}
         config.update(track_weights=centre, map_weights=centre)
@@ -386,8 +381,9 @@ def convert(argv):
     H, W = write_frames(args.dst, sequence, camera)
     fx, fy, cx, cy = camera.intrinsics
     intrinsics = dict(H=H, W=W, fx=fx, fy=fy, cx=cx, cy=cy, depth_scale=camera.depth_scale)
+    tools = {"evaluate": {"mesh_voxel": MESH_VOXEL.get(camera.freiburg, 0.01)}}
     write_scene(args.dst, intrinsics, scene_config(camera.freiburg), sequence.stamps,
-                sequence.poses, bound)
+                sequence.poses, bound, tools)
 
 
 if __name__ == "__main__":

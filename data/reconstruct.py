@@ -5,7 +5,8 @@
     python data/reconstruct.py out/tiny      # or data/evaluate.py, which runs this and more
 
 It reads the run's folder through dfslam.py's own functions (metrics.json names the scene,
-config.json holds the run's Config, map.pt the map and the final poses) and writes:
+config.json holds the run's Config, map.pt the map and the poses) and writes, by its settings
+(EvalConfig: scene.json's "tools" -> "evaluate", then the flags):
 - mesh.ply: marching cubes of the SDF s at mesh_voxel inside the bound, coloured by the colour
   decoder, without the faces that no input view saw at its estimated pose (the authors' culling);
 - depth_l1_cm and psnr_db into metrics.json: every eval_every-th input view re-rendered at its
@@ -15,6 +16,7 @@ Bad input (no run there, a run without its map) exits 2 with one line naming the
 Needs dfslam.py (one folder up) and scikit-image.
 """
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -34,14 +36,29 @@ need = dfslam.need
 
 
 # %% [markdown]
-# ## A run's folder
+# ## The evaluation's settings, and a run's folder
 #
 # What `dfslam.py` wrote: `metrics.json` names the scene, `config.json` holds the run's `Config`,
-# `map.pt` the map and the final poses. The scene is read again with the run's settings, so the
-# frames are the run's own (crop, downscale, stride).
+# `map.pt` the map and the poses. The scene is read again with the run's settings, so the
+# frames are the run's own (crop, downscale, stride). The evaluation's own settings are
+# `EvalConfig`'s: a scene sets them in its `scene.json` ("tools": {"evaluate": {...}}), a user
+# by a flag of `data/evaluate.py`.
 
 
 # %%
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    # -- reconstruction and evaluation (the authors' meshing; the field's protocol)
+    mesh_voxel: float = 0.01  # authors (Replica): marching-cubes grid spacing (m)
+    mesh_samples: int = 200_000  # NICE-SLAM protocol: surface samples per mesh for acc / comp
+    comp_threshold: float = 0.05  # NICE-SLAM protocol: completion ratio counts gt within 5 cm
+    eval_every: int = 4  # re-render every k-th input view for depth L1 and PSNR
+    eval_pixels: int = 8192  # ours: a view is scored on this many of its pixels with depth (0: all)
+    n_pictures: int = 3  # input | rendered | error pictures written
+    picture_dpi: int = 100  # pixels per inch of each picture and figure (PNG)
+    render_chunk: int = 8192  # rays per batch when rendering whole images
+
+
 def read_json(path):
     """A JSON file the run wrote, its errors naming it."""
     try:
@@ -56,31 +73,50 @@ def quiet(message):
 
 
 class RunScene(NamedTuple):
-    """A finished run's metrics (dict), Config, prepared Scene and frame indices (N,)."""
+    """A finished run's metrics (dict), Config, prepared Scene, frame indices (N,), and the
+    evaluation's settings (EvalConfig)."""
     metrics: dict
     cfg: dfslam.Config
     scene: dfslam.Scene
     ids: list
+    ev: EvalConfig = EvalConfig()
+    tools: dict = None  # config.json's: the settings of the tools the run used
 
 
-def open_scene(run_dir):
-    """The run in run_dir: its metrics.json and config.json, and its scene read again with that
-    Config -> RunScene."""
+def open_scene(run_dir, flags=None):
+    """The run in run_dir: its metrics.json and config.json, its scene read again with that
+    Config, and the evaluation's settings (the scene's, then flags, a dict) -> RunScene."""
     need(os.path.isdir(run_dir), f"{run_dir}: no such folder (run dfslam.py first)")
     metrics = read_json(os.path.join(run_dir, "metrics.json"))
     need("scene" in metrics, f"{run_dir}/metrics.json: names no scene (re-run dfslam.py)")
     config = read_json(os.path.join(run_dir, "config.json"))
+    tools = config.pop("tools", {})  # the settings of the tools the run used, not Config's
     cfg = dfslam.as_config(config, f"{run_dir}/config.json")
     scene = dfslam.load_scene(metrics["scene"])
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
-    return RunScene(metrics, cfg, scene, dfslam.frame_ids(cfg, scene))
+
+    values = {**scene.tools.get("evaluate", {}), **(flags or {})}
+    ev = dfslam.as_settings(EvalConfig, values, f"{scene.name}: the evaluation's settings")
+    return RunScene(metrics, cfg, scene, dfslam.frame_ids(cfg, scene), ev, tools)
+
+
+def load_map(path, device=None):
+    """Rebuild (model, cfg, poses (N, 4, 4)) from a run's map.pt, ready to render: on device
+    (None: the run's own, cfg.device), with the lookup a run there uses (scene_model)."""
+    saved = torch.load(path, map_location="cpu", weights_only=True)
+
+    cfg = dfslam.as_config(json.loads(saved["config"]), f"{path}: its config")
+    device = dfslam.pick_device(device or cfg.device)
+    model = dfslam.scene_model(cfg, saved["state"]["geo.bound"], device)
+    model.load_state_dict(saved["state"])
+    return model, cfg, saved["poses"].numpy()
 
 
 def open_map(run_dir, device=None):
     """The run's map.pt -> (model, poses (N, 4, 4)), on device (None: the run's own)."""
     path = os.path.join(run_dir, "map.pt")
     need(os.path.exists(path), f"{path}: not there (the run did not finish its loop)")
-    model, _, est = dfslam.load_map(path, device)
+    model, _, est = load_map(path, device)
     return model, est
 
 
@@ -242,14 +278,14 @@ def read_ply(path):
 
 
 # %%
-def render_at(model, cfg, K, c2w, depth, v, u, gen):
-    """Render the pixels (v, u) (P,) of one view whose measured depth (H, W) they have ->
-    colour (P, 3), depth (P,)."""
+def render_at(model, cfg, K, c2w, depth, v, u, gen, chunk=EvalConfig.render_chunk):
+    """Render the pixels (v, u) (P,) of one view whose measured depth (H, W) they have, chunk
+    rays at a time -> colour (P, 3), depth (P,)."""
     rgb = []
     d_hat = []
     with torch.no_grad():
         pixels = torch.arange(len(u), device=depth.device)
-        for k in pixels.split(cfg.render_chunk):
+        for k in pixels.split(chunk):
             uv = torch.stack([u[k], v[k]], -1)  # (R, 2)
             c2w_k = c2w.expand(len(k), 4, 4)
             rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, c2w_k)
@@ -262,12 +298,12 @@ def render_at(model, cfg, K, c2w, depth, v, u, gen):
     return torch.cat(rgb), torch.cat(d_hat)
 
 
-def render_image(model, cfg, K, c2w, depth, gen):
+def render_image(model, cfg, K, c2w, depth, gen, chunk=EvalConfig.render_chunk):
     """Render every pixel with measured depth of one view -> colour (H, W, 3), depth (H, W)."""
     v, u = torch.nonzero(depth > 0, as_tuple=True)
     rgb = depth.new_zeros(*depth.shape, 3)
     d_hat = torch.zeros_like(depth)
-    rgb_at, d_at = render_at(model, cfg, K, c2w, depth, v, u, gen)
+    rgb_at, d_at = render_at(model, cfg, K, c2w, depth, v, u, gen, chunk)
     rgb[v, u] = rgb_at
     d_hat[v, u] = d_at
     return rgb, d_hat
@@ -296,10 +332,10 @@ def input_views(scene, ids, poses, log=False):
             progress(k, len(ids), "the mesh culled by", log)
 
 
-def write_mesh(path, model, cfg, scene, ids, est, log=None):
-    """mesh.ply: the SDF's zero level, without the faces that no input view (at its estimated
-    pose) saw; a progress line into log. -> the number of faces kept."""
-    verts, faces, rgb = extract_mesh(model, scene.bound, cfg.mesh_voxel, cfg.render_chunk)
+def write_mesh(path, model, cfg, ev, scene, ids, est, log=None):
+    """mesh.ply: the SDF's zero level at ev's mesh_voxel, without the faces that no input view
+    (at its estimated pose) saw; a progress line into log. -> the number of faces kept."""
+    verts, faces, rgb = extract_mesh(model, scene.bound, ev.mesh_voxel, ev.render_chunk)
     views = input_views(scene, ids, est, log)
     used, faces = cull_unseen(verts, faces, views, scene.K, cfg.tr)
     write_ply(path, verts[used], faces, rgb[used])
@@ -314,14 +350,14 @@ def view_scores(colour, depth, rgb_hat, d_hat):
     return l1, -10 * math.log10(mse)
 
 
-def rerender_views(model, cfg, scene, ids, est, shown=(), log=None):
+def rerender_views(model, cfg, ev, scene, ids, est, shown=(), log=None):
     """Depth L1 (cm) and PSNR (dB), the means over every eval_every-th input view re-rendered
     at its estimated pose (scored on scored_pixels' eval_pixels), and for the positions in
     `shown` the images {frame number: (colour, rgb, depth, d_hat)} (numpy) a picture of the
     view needs, rendered whole. A progress line into log."""
     dev = next(model.parameters()).device
     gen = torch.Generator(dev).manual_seed(cfg.seed)
-    evals = list(range(0, len(ids), cfg.eval_every))
+    evals = list(range(0, len(ids), ev.eval_every))
 
     l1 = []
     psnr = []
@@ -330,15 +366,17 @@ def rerender_views(model, cfg, scene, ids, est, shown=(), log=None):
         frame = dfslam.read_frame(scene, ids[n])
         colour, depth = (t.to(dev) for t in frame)
         c2w = torch.tensor(est[n]).float().to(dev)
-        v, u = scored_pixels(depth, cfg.eval_pixels, gen)
+        v, u = scored_pixels(depth, ev.eval_pixels, gen)
         if n in shown:  # the whole image, scored on the same pixels
-            rgb_image, d_image = render_image(model, cfg, scene.K, c2w, depth, gen)
+            rgb_image, d_image = render_image(model, cfg, scene.K, c2w, depth, gen,
+                                              ev.render_chunk)
             images = (colour, rgb_image, depth, d_image)
             pictures[ids[n]] = [t.cpu().numpy() for t in images]
             rgb_hat = rgb_image[v, u]
             d_hat = d_image[v, u]
         else:
-            rgb_hat, d_hat = render_at(model, cfg, scene.K, c2w, depth, v, u, gen)
+            rgb_hat, d_hat = render_at(model, cfg, scene.K, c2w, depth, v, u, gen,
+                                       ev.render_chunk)
 
         scores = view_scores(colour[v, u], depth[v, u], rgb_hat, d_hat)
         l1.append(scores[0])
@@ -352,10 +390,10 @@ def rerender_views(model, cfg, scene, ids, est, shown=(), log=None):
     return metrics, pictures
 
 
-def shown_views(cfg, n_frames):
+def shown_views(ev, n_frames):
     """The n_pictures positions, evenly among the re-rendered ones, that get a picture."""
-    evals = list(range(0, n_frames, cfg.eval_every))
-    spread = np.linspace(0, len(evals) - 1, cfg.n_pictures)
+    evals = list(range(0, n_frames, ev.eval_every))
+    spread = np.linspace(0, len(evals) - 1, ev.n_pictures)
     picks = spread.round().astype(int)
     return {evals[k] for k in picks}
 
@@ -365,12 +403,13 @@ def reconstruct(run_dir, run, model, est, shown=(), log=None):
     """The run in run_dir (open_scene's run, its map and poses): mesh.ply written, then its
     views re-rendered -> their depth L1 and PSNR, and the pictures' images (rerender_views)."""
     cfg = run.cfg
-    views = len(range(0, len(est), cfg.eval_every))
-    print(f"{run_dir}: the mesh at {cfg.mesh_voxel} m, {views} views re-rendered", file=log)
+    ev = run.ev
+    views = len(range(0, len(est), ev.eval_every))
+    print(f"{run_dir}: the mesh at {ev.mesh_voxel} m, {views} views re-rendered", file=log)
 
     path = os.path.join(run_dir, "mesh.ply")
-    write_mesh(path, model, cfg, run.scene, run.ids, est, log)
-    return rerender_views(model, cfg, run.scene, run.ids, est, shown, log)
+    write_mesh(path, model, cfg, ev, run.scene, run.ids, est, log)
+    return rerender_views(model, cfg, ev, run.scene, run.ids, est, shown, log)
 
 
 def add_metrics(run_dir, new):
@@ -381,13 +420,25 @@ def add_metrics(run_dir, new):
     return metrics
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def run_parser(description):
+    """The tools' command line: the run's folder, --device, and a flag per EvalConfig field."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("run", help="the folder dfslam.py wrote (out/<scene name>)")
     ap.add_argument("--device", help="where to render (default: the run's own)")
-    args = ap.parse_args(argv)
+    dfslam.add_flags(ap, EvalConfig)
+    return ap
+
+
+def eval_flags(args):
+    """The EvalConfig fields among parsed flags (a Namespace) -> a dict."""
+    names = [f.name for f in dataclasses.fields(EvalConfig)]
+    return {k: getattr(args, k) for k in names if hasattr(args, k)}
+
+
+def main(argv=None):
+    args = run_parser(__doc__.split("\n")[0]).parse_args(argv)
     try:
-        run = open_scene(args.run)
+        run = open_scene(args.run, eval_flags(args))
         model, est = open_map(args.run, args.device)
         metrics = reconstruct(args.run, run, model, est)[0]
     except dfslam.InputError as e:

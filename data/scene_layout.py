@@ -8,7 +8,8 @@ prepare_scannet.py) so that each dataset's quirks are dealt with once, here in d
                                   axes); a line of nan = pose unknown for that frame
     DST/timestamps.txt            the source's timestamp of each frame (traj_est.txt keeps them)
     DST/scene.json                camera (H, W, fx, fy, cx, cy, depth_scale), optional bound, and
-                                  "config": the dataset's settings for dfslam.Config
+                                  "config": the dataset's settings for dfslam.Config,
+                                  "tools": those of the tools in data/ ({"evaluate": {...}})
 """
 import json
 import os
@@ -69,13 +70,16 @@ def progress(k, n, what="converted", out=None):
         print(f"{what} frame {k + 1} of {n} ({100 * (k + 1) // n} %)", flush=True, file=out)
 
 
-def write_scene(dst, camera, config, stamps, poses=None, bound=None):
-    """timestamps.txt, traj.txt (poses (N, 4, 4), NaN where unknown, or None) and scene.json."""
+def write_scene(dst, camera, config, stamps, poses=None, bound=None, tools=None):
+    """timestamps.txt, traj.txt (poses (N, 4, 4), NaN where unknown, or None) and scene.json
+    (tools: the settings of the tools in data/, {tool: {name: value}})."""
     with open(os.path.join(dst, "timestamps.txt"), "w") as f:
         f.writelines(f"{t}\n" for t in stamps)
     if poses is not None:
         np.savetxt(os.path.join(dst, "traj.txt"), np.asarray(poses).reshape(len(poses), 16))
     meta = {**camera, **({} if bound is None else {"bound": bound}), "config": config}
+    if tools:
+        meta["tools"] = tools
     with open(os.path.join(dst, "scene.json"), "w") as f:
         json.dump(meta, f, indent=1)
     print(f"wrote {len(stamps)} frames to {dst}")
