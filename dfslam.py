@@ -1836,17 +1836,6 @@ def save_map(path, cfg, result):
     torch.save(saved, path)
 
 
-def load_map(path, device=None):
-    """Rebuild (model, cfg, poses (N, 4, 4)) from a run's map.pt, ready to render: on device
-    (None: the run's own, cfg.device), with the lookup a run there uses (scene_model)."""
-    saved = torch.load(path, map_location="cpu", weights_only=True)
-
-    cfg = as_config(json.loads(saved["config"]), f"{path}: its config")
-    model = scene_model(cfg, saved["state"]["geo.bound"], pick_device(device or cfg.device))
-    model.load_state_dict(saved["state"])
-    return model, cfg, saved["poses"].numpy()
-
-
 # %%
 def summary(m, name, out):
     """The closing lines: the ATE (with ground truth), then speed and size, and where the mesh,
