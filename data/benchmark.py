@@ -1,6 +1,7 @@
 # SPDX-License-Identifier: MIT
-"""Time the hot path at the paper's settings: ms a tracking step (Levenberg-Marquardt's, and an
-Adam iteration), ms a mapping iteration, and peak memory, with a profile by operator.
+"""Time the hot path at the paper's settings: ms a tracking step (the paper's Adam iteration, and
+our Levenberg-Marquardt's from data/lm_tracker.py), ms a mapping iteration, and peak memory, with
+a profile by operator.
 
     python data/make_tiny.py --width 1200 --height 680 --frames 20 --ss 1 --paper-settings \\
         --out data/room0_synth                                   # once, about 3 minutes
@@ -9,7 +10,8 @@ Adam iteration), ms a mapping iteration, and peak memory, with a profile by oper
 
 Each step is timed on a map fitted briefly to frame 0 (`--fit` iterations; a step's cost does not
 depend on how well the map fits), frame 1 tracked from frame 0's pose (or, for a single step, its
-own), a window of `--window` keyframes for mapping. Each copy of dfslam.py given to `--code` runs
+own), a window of `--window` keyframes for mapping. The Levenberg-Marquardt rows run this
+checkout's data/lm_tracker.py on each copy's map. Each copy of dfslam.py given to `--code` runs
 every step once a round, the copies in turn, so that a machine whose speed drifts meets them
 alike; printed: the median of `--repeats` rounds, the fastest, and the ratio of the medians;
 with `--profile`, the operators one tracking frame and one mapping iteration spend their time
@@ -17,7 +19,6 @@ in. Time it alone: two torch processes on two cores slow each other many times o
 seconds a frame of the whole loop are the README's Table 5 command's (its steps.txt).
 """
 import argparse
-import dataclasses
 import importlib.util
 import os
 import resource
@@ -26,6 +27,8 @@ import sys
 import time
 
 import torch
+
+import lm_tracker  # beside this file: our tracker, timed on each copy's map
 
 
 def load_code(path, name):
@@ -72,23 +75,22 @@ def hot_path(df, args):
     colour, depth = frames[1]
     T = poses[1]
     T_guess = poses[0]  # frame 1's start without a velocity: frame 0's pose
-    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)  # every step taken
-    adam = dataclasses.replace(cfg, tracker="adam")
+    lm = lm_tracker.LMConfig(lm_tol=0.0)  # every step taken
 
     def lm_start():  # the frame's start alone: draw the rays, linearise
-        steps = df.lm_steps(model, lm, scene.K, colour, depth, T, gen, 1)
+        steps = lm_tracker.lm_steps(model, cfg, lm, scene.K, colour, depth, T, gen, 1)
         next(steps)
         steps.close()
 
     def lm_step():  # and one step: the Jacobian, the solve, the trial pose's residuals
-        for _ in df.lm_steps(model, lm, scene.K, colour, depth, T, gen, 1):
+        for _ in lm_tracker.lm_steps(model, cfg, lm, scene.K, colour, depth, T, gen, 1):
             pass
 
     def lm_frame():
-        df.track(model, lm, scene.K, colour, depth, T_guess, gen)
+        lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, T_guess, gen, lm.lm_iters)
 
     def adam_frame():
-        df.track(model, adam, scene.K, colour, depth, T_guess, gen)
+        df.track(model, cfg, scene.K, colour, depth, T_guess, gen)
 
     def map_call():
         df.map_window(model, cfg, scene.K, keyframes, gen, iters=cfg.map_iters, n_fixed=1)
@@ -99,7 +101,7 @@ def hot_path(df, args):
     return {
         "LM start (draw + linearise)": (lm_start, 1),
         "LM start + one step": (lm_step, 1),
-        f"LM tracking frame ({cfg.lm_iters} steps), a step": (lm_frame, cfg.lm_iters),
+        f"LM tracking frame ({lm.lm_iters} steps), a step": (lm_frame, lm.lm_iters),
         f"Adam tracking frame ({cfg.track_iters} its), an it": (adam_frame, cfg.track_iters),
         f"mapping ({cfg.map_iters} its, {args.window} kf), an it": (map_call, cfg.map_iters),
         "mapping frame 0 (its pose held), an it": (map_first, cfg.map_iters),

@@ -21,7 +21,6 @@ Without a ground-truth mesh (a real recording) the mesh scores are skipped and i
 Bad input (no run there, a run without its map, a mesh it cannot read) exits 2 with one line
 naming the file. Needs dfslam.py (one folder up), scipy and matplotlib.
 """
-import argparse
 import os
 import sys
 

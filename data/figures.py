@@ -13,8 +13,6 @@ numbers as a matplotlib Figure (the object-oriented API: no pyplot state, headle
 notebook). The map is read, never changed. Bad input exits 2 with one line naming the file.
 Needs dfslam.py (one folder up) and matplotlib.
 """
-import argparse
-import dataclasses
 import math
 import os
 import sys
