@@ -75,8 +75,8 @@ from scipy.spatial.transform import Rotation
 # | ours: the same lookup, faster on a CPU | | `trilinear_stacked` |
 #
 # Conventions: poses are camera-to-world 4 x 4 matrices in OpenCV axes (x right, y down, z
-# forward); the decoded SDF $s$ is in units of the truncation distance $tr$; shapes in comments
-# use `R` rays, `S` samples a ray, `C` feature channels, `P` points, `B` frames, `H, W` pixels.
+# forward); shapes in comments use `R` rays, `S` samples a ray, `C` feature channels, `P`
+# points, `B` frames, `H, W` pixels.
 
 
 # %% [markdown]
@@ -122,7 +122,7 @@ class Config:
     color_hidden: int = 128  # paper: "two-layer, 128 channels": 18 -> 128 -> 3 (authors')
     shared_grids: bool = False  # ablation (paper Tables 6-8): one grid set (geometry's) for both
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
-    tr: float = 0.06  # paper: truncation distance (m); the decoder's SDF is in units of tr
+    tr: float = 0.06  # paper: truncation distance (m)
     beta: float = 10.0  # paper: sharpness of the TSDF-to-opacity map (Sec. 3.1)
     n_strat: int = 32  # authors (Replica): stratified samples over [0, strat_far * D]
     n_surf: int = 8  # authors (Replica): samples around the measured depth
@@ -497,7 +497,7 @@ class SceneModel(nn.Module):
         )
 
     def sdf(self, x):
-        """s(x) = MLP_g(f_g(x)), Eq. (1), in units of the truncation distance (P, 3) -> (P,)."""
+        """s(x) = MLP_g(f_g(x)), Eq. (1): (P, 3) -> (P,)."""
         return self.geo_decoder(self.geo(x))[:, 0]  # Eq. (1)
 
     def sdf_and_features(self, x):
@@ -681,7 +681,7 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
 # | tail of $P^t_r$ | the rest of $\pm tr$ | Eq. (10), the tail weight | the same |
 # | behind the surface | $> tr$ | none | |
 #
-# With $s$ in units of $tr$, Eq. (9)'s target $tr$ is $s = 1$ and Eq. (10)'s residual is
+# Eq. (9)'s target $tr$ is $s = 1$, and Eq. (10)'s residual is
 # $s\,tr + z_i - D(r)$ in metres. Samples more than $tr$ behind the measured surface get no SDF
 # loss: one depth reading says nothing of what lies behind it.
 #
@@ -732,7 +732,6 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
     centre = centre & geo[:, None]
     tail = tail & geo[:, None]
 
-    # s is in units of tr: the SDF terms compare s tr with the distance to the measured surface.
     sdf_err = (sdf * tr + z_vals - depth_m[:, None]) ** 2  # (R, S) metres^2
     colour = masked_mean(((rgb_m - rgb) ** 2).mean(-1), seen)  # Eq. (7)
     depth = masked_mean((depth_m - depth) ** 2, geo)  # Eq. (8)
