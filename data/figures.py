@@ -651,7 +651,7 @@ def figure_of_tracking(model, cfg, scene, ids, est, n, lm):
 
     trackers = [
         ("Adam", dfslam.track_steps, cfg.track_iters),
-        ("Levenberg-Marquardt", lm_steps, lm_tracker.frame_iters(lm, lm.lm_iters, n)),
+        ("Levenberg-Marquardt (ours)", lm_steps, lm_tracker.frame_iters(lm, lm.lm_iters, n)),
     ]
     traces = []
     budgets = {}
