@@ -1169,8 +1169,11 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker=track
 #
 # Not part of the paper. A CPU's 3-D `grid_sample` is not vectorised, its 2-D one is: stacking a
 # grid's z-slices into one tall image and blending two bilinear lookups along z gives the same
-# values (a test), 2.9 times faster for tracking and 2.1 times for mapping at the paper's settings
-# on a 2-core CPU. `run` hands it to the model on a CPU; the method above uses `trilinear`.
+# values (a test), faster: measured on a 2-core Xeon, whole iterations at the paper's settings (a
+# room0-sized bound, 2000 tracking rays, 4000 mapping rays over 10 keyframes, 40 samples a ray),
+# medians of 3 interleaved rounds, tracking 1479 -> 507 ms (2.9 x), mapping 3674 -> 1754 ms
+# (2.1 x) against `trilinear`. `run` hands it to the model on a CPU; the method above uses
+# `trilinear`.
 
 
 # %%
@@ -1179,15 +1182,9 @@ def trilinear_stacked(grid, t, align_corners, split):
     the periodic basis always is), faster on a CPU, whose 3-D sampler is not vectorised and
     2-D one is: z-slices stacked into one (D H, W) image (a view), two bilinear lookups blended
     along z. Points go in `split` batches, which the sampler runs on parallel threads: a fixed
-    split, not the thread count, keeps the float sums the same on any machine.
-
-    Measured on a 2-core Xeon, whole iterations at the paper's settings (a room0-sized bound,
-    2000 tracking rays, 4000 mapping rays over 10 keyframes, 40 samples a ray), medians of 3
-    interleaved rounds: tracking 1479 -> 507 ms (2.9 x), mapping 3674 -> 1754 ms (2.1 x) against
-    `trilinear`. Splits 2, 4 and 8 cost the same on 2 cores (medians of two sittings, 3 and 4
-    rounds: tracking 455-507 ms, mapping 1517-1754 ms); 16 made mapping 17-33 % slower (the
-    grids' gradient is summed over the batches). The default, 8, leaves threads to use on a
-    larger machine."""
+    split, not the thread count, keeps the float sums the same on any machine. Splits 2, 4 and
+    8 cost the same on 2 cores; 16 made mapping 17-33 % slower (the grids' gradient is summed
+    over the batches). The default, 8, leaves threads to use on a larger machine."""
     _, C, n_z, n_y, n_x = grid.shape  # (1, C, D, H, W)
     n = t.new_tensor([n_x, n_y, n_z])  # CPU only: no host-to-device copy
 
