@@ -118,7 +118,7 @@ class Config:
     scene_reso_a: int = 768  # authors: finest appearance cells across the largest extent
     coeff_init_g: float = 0.05  # authors: constant initial geometry coefficients
     coeff_init_a: float = 1.0  # authors: constant initial appearance coefficients
-    geo_hidden: int = 0  # authors: linear 18 -> 1 (the paper's words; see Eq. (1)); 64: a hidden layer
+    geo_hidden: int = 0  # authors: linear 18 -> 1; 64: the paper's words read as a hidden layer
     color_hidden: int = 128  # paper: "two-layer, 128 channels": 18 -> 128 -> 3 (authors')
     shared_grids: bool = False  # ablation (paper Tables 6-8): one grid set (geometry's) for both
     # -- rendering (Sec. 3.1-3.2, 4; sampling from the authors)
@@ -167,7 +167,7 @@ class Config:
     bound_margin: float = 1.0  # metres added around a bound estimated from the first frame
     seed: int = 0  # same seed, device and thread count: the same trajectory
     device: str = "auto"  # auto = cuda, then mps, then cpu
-    lookup_split: int = 8  # ours: the CPU lookup (trilinear_stacked) runs points in this many batches
+    lookup_split: int = 8  # ours: trilinear_stacked, the CPU lookup, splits points into this many
 
 
 # %% [markdown]
