@@ -167,7 +167,7 @@ class Config:
     bound_margin: float = 1.0  # metres added around a bound estimated from the first frame
     seed: int = 0  # same seed, device and thread count: the same trajectory
     device: str = "auto"  # auto = cuda, then mps, then cpu
-    lookup_split: int = 8  # ours: trilinear_stacked, the CPU lookup, splits points into this many
+    lookup_split: int = 8  # ours: batches of points in trilinear_stacked, the CPU lookup
 
 
 # %% [markdown]
