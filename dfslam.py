@@ -1799,6 +1799,7 @@ def as_settings(cls, values, source):
     """An instance of the frozen dataclass cls from a dict of field values (see field_value)."""
     defaults = {f.name: f.default for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - set(defaults))
+
     need(not unknown, f"{source}: unknown key(s) {unknown} (from another version of the code? "
          f"then run the scene again)")
 
@@ -1863,9 +1864,11 @@ def open_run(args):
     Scene and its output folder, made."""
     scene_dir = args.pop("scene")
     out = args.pop("out", None)
+
     scene = load_scene(scene_dir)
     cfg = as_config({**scene.config, **args}, f"{scene_dir}/scene.json")
     scene = prepare_scene(scene, cfg)
+
     out = out or os.path.join("out", scene.name)
     os.makedirs(out, exist_ok=True)
     return cfg, scene, out
@@ -1875,6 +1878,7 @@ def run_and_save(cfg, scene, out, tracker=track, tools=None):
     """config.json (cfg, and the settings of the tools that run, {name: dict}), then run, then
     metrics.json and map.pt -> the metrics."""
     write_json(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "tools": tools or {}})
+
     result = run(cfg, scene, out, tracker=tracker)
 
     result.metrics["scene"] = os.path.abspath(scene.path)  # for the tools in data/
