@@ -850,8 +850,8 @@ def untracked(bound, cfg, K, depth, T):
 # the tracking weights, and takes an Adam step; the pose kept is the one with the lowest loss
 # seen, not the last. The optimiser, its betas and its rates are the authors', but not its
 # variables: they move a quaternion and a world translation, this file the twist $\xi$ on the
-# right of the guess (the preliminaries), their quaternion rate read as radians. A tracker is
-# any function of this signature: `slam` takes one (`data/lm_tracker.py` holds ours).
+# right of the guess (the preliminaries), their quaternion rate read as radians. `slam` takes
+# the tracker as a parameter: any function called as `track` is (`data/lm_tracker.py` has ours).
 
 
 # %%
