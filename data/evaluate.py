@@ -6,7 +6,7 @@ and the ground truth, and the figures of the method at work.
     python data/evaluate.py out/tiny
 
 It reads what the run wrote (metrics.json names the scene, config.json and map.pt hold the
-run's Config, map and final poses) through dfslam.py's own functions, then:
+run's Config, map and poses as tracked) through dfslam.py's own functions, then:
 - data/reconstruct.py: mesh.ply, and every eval_every-th input view re-rendered at its estimated
   pose, for depth L1 and PSNR (n_pictures of them drawn as view_NNNNNN.png);
 - with the scene's mesh_gt.ply (or --gt-mesh) and ground-truth poses, the mesh columns of the
@@ -15,7 +15,8 @@ run's Config, map and final poses) through dfslam.py's own functions, then:
   poses); mesh_samples points are drawn on each mesh by area; accuracy is the mean distance from
   a reconstructed sample to the nearest ground-truth one, completion the reverse, and the
   completion ratio the % of ground-truth samples within comp_threshold of the reconstruction;
-- data/figures.py: the six figures in figures/ and trajectory.png.
+- data/figures.py: the six figures in figures/ and trajectory.png;
+- data/blend.py (ours): traj_blend.txt, the refined keyframes with the frames between blended.
 The numbers are added to the run's metrics.json as each is known, and the row is printed.
 Without a ground-truth mesh (a real recording) the mesh scores are skipped and it says so.
 Bad input (no run there, a run without its map, a mesh it cannot read) exits 2 with one line

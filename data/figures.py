@@ -125,7 +125,7 @@ def draw_trajectory(est_t, gt_t, up):
 # Each figure has a function that computes its numbers (plain arrays, from a model, a `Config` and
 # the scene) and one that draws exactly those numbers as a matplotlib `Figure`; a `figure_of_`
 # function reads what a finished run needs, and `write_figures` saves all six under `figures/`. In
-# a notebook, call either half on a finished run, or on `load_map`'s.
+# a notebook, call either half on a finished run, or on `reconstruct.load_map`'s.
 #
 # ### The factor grids on a slice (Sec. 3.1, Eq. (1))
 #
