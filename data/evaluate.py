@@ -146,6 +146,9 @@ def main(argv=None):
         print(f"  accuracy and completion not scored: {why}")
     name = os.path.basename(os.path.normpath(metrics["scene"]))
     print(table_row(name, metrics))
+    if "blend_ate_rmse_cm" in metrics:
+        print(f"  ours, traj_blend.txt: ATE RMSE {metrics['blend_ate_rmse_cm']:.3f} cm "
+              f"(traj_est.txt: {metrics['ate_rmse_cm']:.3f})")
     print(f"  added to {os.path.join(args.run, 'metrics.json')}")
     return 0
 
