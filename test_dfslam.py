@@ -32,8 +32,10 @@ import dfslam
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "data"))  # the tools beside dfslam.py, which import it
+import blend  # noqa: E402  (data/blend.py)
 import evaluate  # noqa: E402  (data/evaluate.py)
 import figures  # noqa: E402  (data/figures.py)
+import lm_tracker  # noqa: E402  (data/lm_tracker.py)
 import reconstruct  # noqa: E402  (data/reconstruct.py)
 
 TINY = os.path.join(HERE, "data", "tiny")
@@ -222,7 +224,6 @@ def test_loss_weights_are_the_authors_and_each_phase_uses_its_own(tiny_model, sp
         colour=5.0, depth=0.1, free_space=5.0, sdf_centre=2000.0, sdf_tail=10.0)
 
     scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     cfg = dataclasses.replace(
         cfg,
         track_iters=1,
@@ -244,7 +245,7 @@ def test_loss_weights_are_the_authors_and_each_phase_uses_its_own(tiny_model, sp
 DEFAULTS = [
     ("basis_dims", (4, 4, 4, 2, 2, 2), "paper"),  # "[4, 4, 4, 2, 2, 2]"
     ("coeff_reso", 32, "paper"),  # "a resolution of 32"
-    ("geo_hidden", 64, "paper"),  # "64 channels in the hidden layer"
+    ("geo_hidden", 0, "authors"),  # num_layers 1: linear 18 -> 1, their hidden_dim 64 unused
     ("color_hidden", 128, "paper"),  # "a two-layer MLP with 128 channels"
     ("tr", 0.06, "paper"),  # "truncation distance tr to 6 cm"
     ("beta", 10.0, "paper"),  # "beta to 10"
@@ -270,13 +271,6 @@ DEFAULTS = [
     ("track_lr_trans", 0.002, "authors"),
     ("track_betas", (0.5, 0.999), "authors"),
     ("track_outlier", 10.0, "authors"),
-    ("tracker", "lm", "ours"),  # measured against the authors' Adam: README, Departures
-    ("lm_iters", 3, "ours"),
-    ("lm_damping", 1e-3, "ours"),
-    ("lm_tol", 1e-5, "ours"),
-    ("lm_max_trans", 0.05, "ours"),
-    ("lm_max_rot", 0.0873, "ours"),  # 5 degrees
-    ("lm_keep_seen", 0.9, "ours"),
     ("map_iters_first", 1000, "authors"),
     ("map_window", 20, "authors"),  # their mapping_window_size; the paper names |W| only
     ("map_lr_grid", 0.02, "authors"),
@@ -286,19 +280,21 @@ DEFAULTS = [
     ("joint_after", 4, "authors"),  # poses refined from the 6th keyframe on
     ("covis_pixels", 50, "authors"),
     ("covis_margin", 20, "authors"),
-    ("mesh_voxel", 0.01, "authors"),
-    ("mesh_samples", 200_000, "NICE-SLAM"),
-    ("comp_threshold", 0.05, "NICE-SLAM"),
+    ("lookup_split", 8, "ours"),  # the same values, faster on a CPU
 ]
+
+
+def check_default(cls, name, value, source):
+    """A settings class's default against its source, and the field's comment names that
+    source."""
+    assert getattr(cls(), name) == value
+    notes, _ = dfslam.field_notes(cls)
+    assert source in notes[name], notes[name]
 
 
 @pytest.mark.parametrize("name,value,source", DEFAULTS, ids=[row[0] for row in DEFAULTS])
 def test_config_defaults_are_the_numbers_the_paper_and_the_authors_give(name, value, source):
-    """Each default against its source, and the field's comment names that source."""
-    cfg = dfslam.Config()
-    assert getattr(cfg, name) == value
-    notes, _ = dfslam.field_notes()
-    assert source in notes[name], notes[name]
+    check_default(dfslam.Config, name, value, source)
 
 
 def test_the_rotation_rates_are_the_authors_quaternion_rates_in_radians():
@@ -542,7 +538,7 @@ def test_parameter_count_matches_table5_and_does_not_grow_with_the_scene():
     """The paper's Fig. 7 claim: model size does not grow with the map. Table 5's "10.15 MB" is
     the parameter count / 2^20 at ESLAM's room0 bound; the authors' code has 10,627,846 at their
     room0 bound; cubes of 5 to 40 m (the README's table) all hold the same count."""
-    cfg = dfslam.Config(geo_hidden=0)  # the authors' linear geometry decoder
+    cfg = dfslam.Config()  # the authors' linear geometry decoder
 
     def count(bound):
         return n_params(dfslam.SceneModel(cfg, bound))
@@ -554,8 +550,8 @@ def test_parameter_count_matches_table5_and_does_not_grow_with_the_scene():
     assert round(10_646_962 / 2 ** 20, 2) == 10.15
     cubes = [count([[0, m]] * 3) for m in (5, 10, 20, 40)]
     assert cubes == [10_645_242] * 4
-    paper = dfslam.SceneModel(dfslam.Config(), [[0, 5]] * 3)  # the hidden layer: 1,263 more
-    assert n_params(paper) == 10_645_242 + 1_263
+    hidden = dfslam.SceneModel(dfslam.Config(geo_hidden=64), [[0, 5]] * 3)  # 1,263 more
+    assert n_params(hidden) == 10_645_242 + 1_263
 
 
 def test_basis_resolutions_rise_linearly_and_fill_the_budget():
@@ -614,6 +610,22 @@ def test_the_colour_decoder_is_linear_gelu_linear_sigmoid_by_hand():
     expected = torch.sigmoid(gelu @ last.weight.T)
     with torch.no_grad():
         torch.testing.assert_close(model.color_decoder(f), expected, atol=1e-7, rtol=1e-6)
+
+
+def test_the_geometry_decoder_is_the_authors_bias_free_linear_layer_or_a_hidden_one_of_64():
+    """MLP_g of Eq. (1) by default: one linear layer 18 -> 1 without a bias, s = w . f;
+    geo_hidden 64 reads the paper's words as a hidden layer: 18 -> 64, GELU, -> 1."""
+    model = dfslam.SceneModel(small_cfg(), [[0, 1]] * 3)
+    linear = model.geo_decoder
+    assert isinstance(linear, torch.nn.Linear)
+    assert (linear.in_features, linear.out_features) == (18, 1)
+    assert linear.bias is None
+    f = torch.randn(50, 18, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        torch.testing.assert_close(model.geo_decoder(f)[:, 0], f @ linear.weight[0])
+    hidden = dfslam.SceneModel(small_cfg(geo_hidden=64), [[0, 1]] * 3).geo_decoder
+    assert [type(m).__name__ for m in hidden] == ["Linear", "GELU", "Linear"]
+    assert hidden[0].out_features == 64
 
 
 # ---- Sec. 3.1: weights and depth, Eq. (2)-(4) ------------------------------------------------
@@ -837,53 +849,6 @@ def test_loss_terms_match_per_ray_loops():
     assert terms._fields == ("colour", "depth", "free_space", "sdf_centre", "sdf_tail")
 
 
-def test_noise_weights_are_inverse_variances_of_mean_one_over_the_rays_kept():
-    """A ray's weight is 1 / sigma(D)^2 for sigma = a + b (D - c)^2 (Kinect's model with
-    Nguyen et al.'s numbers), divided by the mean over the depth terms' rays: a weighted mean
-    whose weights average 1, so the lambdas of Eq. (11) keep their meaning. b = 0: all 1."""
-    D = torch.tensor([0.8, 1.0, 2.0, 3.0, 0.0])
-    geo = torch.tensor([True, True, True, True, False])
-    noise = (0.0012, 0.0019, 0.4)
-    sigma = [0.0012 + 0.0019 * (d - 0.4) ** 2 for d in D.tolist()]
-    inverse = [1 / s ** 2 for s in sigma]
-    mean = sum(inverse[:4]) / 4
-    w = dfslam.noise_weights(D, geo, noise)
-    assert np.allclose(w.tolist(), [i / mean for i in inverse], rtol=1e-5)
-    assert w[geo].mean().item() == pytest.approx(1.0, rel=1e-6)
-    assert w[2] / w[3] == pytest.approx((sigma[3] / sigma[2]) ** 2, rel=1e-5)  # far counts less
-    assert dfslam.noise_weights(D, geo, (1.0, 0.0, 0.0)).tolist() == [1.0] * 5
-    assert dfslam.noise_weights(D, torch.zeros(5, dtype=torch.bool), noise).isfinite().all()
-
-
-def test_depth_noise_weights_the_terms_measured_against_the_depth_only():
-    """Eq. (8) and (10) become weighted means with noise_weights' weights; the colour and
-    free-space terms, whose residuals do not hold D, are as they were."""
-    g = torch.Generator().manual_seed(6)
-    R, S, tr = 6, 30, 0.06
-    D = 0.5 + 2.5 * torch.rand(R, generator=g)
-    z = torch.sort(torch.rand(R, S, generator=g) * 1.2 * D[:, None], -1).values
-    sdf = torch.randn(R, S, generator=g)
-    rgb = torch.rand(R, 3, generator=g)
-    C = torch.rand(R, 3, generator=g)
-    depth = D + 0.01 * torch.randn(R, generator=g)
-    valid = torch.tensor([True, True, False, True, True, True])
-    seen = torch.ones(R, dtype=torch.bool)
-    noise = (0.0012, 0.0019, 0.4)
-    w = dfslam.noise_weights(D, valid, noise)
-    terms = dfslam.loss_terms(rgb, depth, sdf, z, C, D, seen, valid, tr=tr, centre_band=0.4,
-                              noise=noise)
-    plain = dfslam.loss_terms(rgb, depth, sdf, z, C, D, seen, valid, tr=tr, centre_band=0.4)
-    expect = [
-        ((C - rgb) ** 2).mean().item(),
-        (w * (D - depth) ** 2)[valid].mean().item(),
-        *slow_sdf_terms(z, D, sdf, valid, tr, w.tolist()),
-    ]
-    assert np.allclose([t.item() for t in terms], expect, rtol=1e-5, atol=1e-12)
-    assert terms.colour == plain.colour
-    assert terms.free_space == plain.free_space
-    assert terms.depth != pytest.approx(plain.depth.item(), rel=1e-3)  # it does weigh
-
-
 def terms_of(model, cfg, uv, depth, rgb, rays):
     """The loss terms of frame_loss on the rays `rays` of these pixels (identity camera)."""
     c2w = torch.eye(4).expand(len(rays), 4, 4)
@@ -995,7 +960,6 @@ def test_tracking_returns_the_lowest_loss_pose_seen_not_the_last(tiny_model, spy
     """The loss is made lowest at the third of five iterations: track returns that iteration's
     pose (re-projected on SE(3)) and loss, as the authors do."""
     scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, T = tiny_frame(scene, 3)
     real = dfslam.frame_loss
     factors = iter([1.0, 1.0, 0.01, 1.0, 1.0])
@@ -1009,8 +973,9 @@ def test_tracking_returns_the_lowest_loss_pose_seen_not_the_last(tiny_model, spy
     calls = spy("frame_loss", scaled)
     cfg = dataclasses.replace(cfg, track_iters=5)
     g = torch.Generator().manual_seed(0)
-    pose, loss = dfslam.track(model, cfg, scene.K, colour, depth, T, g)
+    pose, loss, iters = dfslam.track(model, cfg, scene.K, colour, depth, T, g)
     poses = [c["c2w"][0].detach() for c in calls]
+    assert iters == 5
     assert loss == pytest.approx(losses[2])
     torch.testing.assert_close(pose, dfslam.orthonormalize(poses[2]))
     assert (pose - dfslam.orthonormalize(poses[-1])).abs().max() > 1e-5  # not the last one
@@ -1020,39 +985,40 @@ def test_tracking_recovers_a_displaced_pose_and_keeps_it_on_se3(tiny_model):
     """From 1.5 cm and 1.4 degrees off, 40 iterations on the frozen map come back closer; a
     start that is not a rotation (scaled by 1 %) comes back as one."""
     scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, gt = tiny_frame(scene, 0)
     start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
     cfg = dataclasses.replace(cfg, track_iters=40)
     g = torch.Generator().manual_seed(0)
-    T, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
+    T, _, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
     assert (T - gt)[:3, 3].norm() < 0.5 * (start - gt)[:3, 3].norm()
 
     bent = gt.clone()
     bent[:3, :3] *= 1.01
     two = dataclasses.replace(cfg, track_iters=2)
-    T, _ = dfslam.track(model, two, scene.K, colour, depth, bent, g)
+    T, _, _ = dfslam.track(model, two, scene.K, colour, depth, bent, g)
     assert is_rotation(T[:3, :3])
+
+
+def assert_clear_of_the_border(calls, scene, edge):
+    """Every pixel the calls (each with its uv (R, 2)) drew lies edge pixels clear of the
+    border."""
+    u, v = torch.cat([c["uv"] for c in calls]).unbind(-1)
+    assert u.min() >= edge
+    assert u.max() < scene.W - edge
+    assert v.min() >= edge
+    assert v.max() < scene.H - edge
 
 
 def test_tracking_draws_pixels_clear_of_its_border_and_the_border_scales(tiny_model, spy):
     """The track_edge border (in input pixels, so halved with --downscale 2) is never drawn; a
     frame whose depth lies only in the border keeps its guess, untracked."""
     scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, T = tiny_frame(scene, 2)
     g = torch.Generator().manual_seed(0)
     calls = spy("frame_loss")
     edge = dataclasses.replace(cfg, track_edge=12, track_iters=3)
     dfslam.track(model, edge, scene.K, colour, depth, T, g)
-    lm_calls = spy("linearise")
-    dfslam.track(model, dataclasses.replace(edge, tracker="lm"), scene.K, colour, depth, T, g)
-    for drawn in (calls, lm_calls):
-        u, v = torch.cat([c["uv"] for c in drawn]).unbind(-1)
-        assert u.min() >= 12
-        assert u.max() < scene.W - 12
-        assert v.min() >= 12
-        assert v.max() < scene.H - 12
+    assert_clear_of_the_border(calls, scene, 12)
 
     ring = torch.zeros_like(depth)
     ring[:10] = 1.5  # depth only within 10 px of the border
@@ -1060,10 +1026,10 @@ def test_tracking_draws_pixels_clear_of_its_border_and_the_border_scales(tiny_mo
     ring[:, :10] = 1.5
     ring[:, -10:] = 1.5
     calls.clear()
-    assert dfslam.track(model, edge, scene.K, colour, ring, T, g) == (T, None)
+    assert dfslam.track(model, edge, scene.K, colour, ring, T, g) == (T, None, 0)
     assert not calls
     halved = dataclasses.replace(edge, downscale=2)  # 12 input pixels are 6 of these
-    pose, loss = dfslam.track(model, halved, scene.K, colour, ring, T, g)
+    pose, loss, _ = dfslam.track(model, halved, scene.K, colour, ring, T, g)
     u, v = torch.cat([c["uv"] for c in calls]).unbind(-1)
     assert isinstance(loss, float)
     assert min(u.min(), v.min()) == 6
@@ -1079,34 +1045,11 @@ def pose_increment(T, T1):
     return rho, phi
 
 
-@pytest.mark.parametrize("tracker", ["adam", "lm"])
-def test_depth_noise_weighs_tracking_and_not_mapping(tiny_model, spy, tracker):
-    """Both trackers weigh rays by depth_noise (Adam's loss, LM's residuals); the mapper weighs
-    every ray alike whatever depth_noise says (measured on tracking only)."""
-    scene, cfg, model = tiny_model
-    noise = (0.0012, 0.0019, 0.4)
-    cfg = dataclasses.replace(cfg, tracker=tracker, depth_noise=noise, track_iters=1,
-                              lm_iters=1, map_iters=1)
-    calls = spy("noise_weights")
-    colour, depth, T = tiny_frame(scene, 2)
-    g = torch.Generator().manual_seed(0)
-    dfslam.track(model, cfg, scene.K, colour, depth, T, g)
-    assert calls
-    assert all(c["noise"] == noise for c in calls)
-
-    calls.clear()
-    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
-    dfslam.map_window(copy.deepcopy(model), cfg, scene.K, [kf, kf], g, iters=1, n_fixed=1)
-    assert calls
-    assert all(c["noise"] == (1.0, 0.0, 0.0) for c in calls)
-
-
 def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, spy):
     """Adam's first step moves every parameter by its learning rate, so the second iteration's
     pose is T exp(xi) with |rho_k| = lr_trans and |phi_k| = lr_rot: in tracking and in mapping,
     where the window's first frame is held."""
     scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     cfg = dataclasses.replace(
         cfg,
         track_iters=2,
@@ -1134,389 +1077,9 @@ def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, spy)
     torch.testing.assert_close(second[0], T)  # the first frame is held
 
 
-# ---- Tracking by Levenberg-Marquardt ---------------------------------------------------------
-def lm_problem(tiny_model, dtype=torch.float32, **changes):
-    """Frame 0 of data/tiny, 200 of its pixels with fixed samples, the map fitted to it, and a
-    pose 1.5 cm and 1.4 degrees off its true one, all in dtype."""
-    scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, **changes)
-    colour, depth, gt = tiny_frame(scene, 0)
-    g = torch.Generator().manual_seed(1)
-    uv = dfslam.sample_pixels((depth > 0)[None], 200, 1.0, g, edge=4)[0]
-    rgb_m = colour[uv[:, 1], uv[:, 0]].to(dtype)
-    depth_m = depth[uv[:, 1], uv[:, 0]].to(dtype)
-    z = dfslam.sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
-                        halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=g)
-    off = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01], dtype=dtype)
-    T = gt.to(dtype) @ dfslam.se3_exp(off)
-    return cfg, scene.K, uv, T, z, rgb_m, depth_m
-
-
-@pytest.mark.parametrize("noise", [(1.0, 0.0, 0.0), (0.0012, 0.0019, 0.4)])
-def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model, noise):
-    scene, _, model = tiny_model
-    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, depth_noise=noise)
-    lin = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
-    assert lin.per_ray().shape == (200, 4)
-    assert lin.per_sample.shape == z.shape
-
-    rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, T.expand(200, 4, 4))
-    rgb, depth, sdf = dfslam.render_rays(model, rays_o, rays_d, z, beta=cfg.beta,
-                                         detach_color_weights=True)
-    seen, geo = dfslam.rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth,
-                                 cfg.track_outlier)
-    terms = dfslam.loss_terms(rgb, depth, sdf, z, rgb_m, depth_m, seen, geo, tr=cfg.tr,
-                              centre_band=cfg.centre_band, noise=noise)
-    loss = dfslam.total_loss(terms, cfg.track_weights)
-    assert lin.residuals().square().sum().item() == pytest.approx(loss.item(), rel=1e-5)
-
-    # Term by term: one weight at a time.
-    for k, name in enumerate(dfslam.Losses._fields):
-        only = dfslam.Losses(*[float(j == k) for j in range(5)])
-        just_k = dataclasses.replace(cfg, track_weights=only)
-        one = dfslam.linearise(model, just_k, K, uv, T, z, rgb_m, depth_m)
-        alone = one.residuals().square().sum().item()
-        assert alone == pytest.approx(terms[k].item(), rel=1e-5), name
-
-
-def test_linearise_uses_the_rays_it_is_given_not_those_it_finds(tiny_model):
-    """masks fix which rays each term sees: a ray left out has no residual, whatever the pose
-    says, and the counts that scale the rest are the masks' (Levenberg-Marquardt holds the
-    start pose's masks for every trial)."""
-    scene, _, model = tiny_model
-    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model)
-    found = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
-    assert found.seen.all()
-    half = torch.arange(200) < 100
-    given = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, (half, half & found.geo))
-    assert torch.equal(given.seen, half)
-    assert (given.per_ray()[~half] == 0).all()
-    assert (given.per_sample[~half] == 0).all()
-    colour_half = found.colour[half] * (200 / 100) ** 0.5  # a mean over half the rays
-    torch.testing.assert_close(given.colour[half], colour_half)
-
-
-def central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h):
-    """The residuals' Jacobian (M, 6) by central differences of T exp(+-h e_k)."""
-    columns = []
-    for k in range(6):
-        e = torch.zeros(6, dtype=T.dtype)
-        e[k] = h
-        ahead = dfslam.linearise(model, cfg, K, uv, T @ dfslam.se3_exp(e), z, rgb_m, depth_m)
-        behind = dfslam.linearise(model, cfg, K, uv, T @ dfslam.se3_exp(-e), z, rgb_m, depth_m)
-        columns.append((ahead.residuals() - behind.residuals()) / (2 * h))
-    return torch.stack(columns, 1)
-
-
-def test_the_jacobian_is_the_residuals_derivative_along_each_twist_axis(tiny_model):
-    """In float64, against central differences of T exp(+-h e_k): every row, where the colour
-    weights are not detached; where they are (the authors'), the depth and SDF rows, and the
-    colour rows are the derivative through the features alone, as Adam's gradient is."""
-    scene, _, model = tiny_model
-    model = copy.deepcopy(model).double()
-    model.requires_grad_(False)
-    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, torch.float64,
-                                                  detach_color_weights=False)
-    J = dfslam.jacobian(dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m))
-    slow = central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h=1e-7)
-    assert J.shape == (200 * (4 + z.shape[1]), 6)
-    assert (J - slow).norm() < 1e-4 * slow.norm()
-    close = torch.isclose(J, slow, rtol=1e-5, atol=1e-6 * slow.abs().max().item())
-    assert close.float().mean() > 0.999  # the rest: a sample within h of a lookup cell's face
-
-    cfg = dataclasses.replace(cfg, detach_color_weights=True)
-    detached = dfslam.jacobian(dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m))
-    rows = torch.arange(len(J))
-    colour = (rows < 800) & (rows % 4 != 3)  # per ray: colour's three, then depth's one
-    torch.testing.assert_close(detached[~colour], J[~colour])
-    assert (detached[colour] - J[colour]).norm() > 0.1 * J[colour].norm()
-
-
-@pytest.mark.parametrize("detached", [True, False])
-def test_the_jacobian_passes_once_through_geometry_and_once_a_colour_through_appearance(
-        tiny_model, monkeypatch, detached):
-    """Every geometric route from a residual to the twist runs through the samples' SDF, so one
-    backward pass through the geometry grids serves the depth and SDF rows (and colour's way
-    through the weights, when they are not detached); colour's three rows take a pass each
-    through the appearance grids, and none through the other field."""
-    scene, _, model = tiny_model
-    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, detach_color_weights=detached)
-    passes = {"geo": 0, "app": 0}
-    for name in passes:
-        field = getattr(model, name)
-
-        def counted(x, forward=field.forward, name=name):
-            features = forward(x)
-            features.register_hook(lambda grad: passes.__setitem__(name, passes[name] + 1))
-            return features
-        monkeypatch.setattr(field, "forward", counted)
-    lin = dfslam.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m)
-    assert passes == {"geo": 0, "app": 0}
-    dfslam.jacobian(lin)
-    assert passes == {"geo": 1, "app": 3}
-
-
-@pytest.fixture(scope="module")
-def frame0_map(tiny_model):
-    """tiny_model's map fitted 100 iterations more to frame 0 at its true pose (a few seconds):
-    a field whose loss has its minimum within a millimetre of that pose."""
-    scene, cfg, model = tiny_model
-    model = copy.deepcopy(model)
-    colour, depth, T0 = tiny_frame(scene, 0)
-    kf = dfslam.make_keyframe(colour, depth, T0, scene.depth_scale)
-    gen = torch.Generator().manual_seed(0)
-    dfslam.map_window(model, cfg, scene.K, [kf], gen, iters=100, n_fixed=1)
-    return scene, cfg, model
-
-
-def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map, spy):
-    """On a map fitted to frame 0 at its true pose: from 1.5 cm and 1.4 degrees off, within
-    1 mm and 0.1 degrees in 5 steps, where Adam's 12 (the tiny scene's) stay 10 x further;
-    the same pixels and samples every step, and the loss returned is Eq. (11) at the pose."""
-    scene, cfg, model = frame0_map
-    colour, depth, gt = tiny_frame(scene, 0)
-    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
-    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=5)
-    calls = spy("linearise")
-    T, loss = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
-    calls = list(calls)  # the tracker's calls, not this test's below
-    truth = gt.double().numpy()
-    trans_cm, rot_deg = figures.pose_error(T.double().numpy(), truth)
-    assert trans_cm < 0.1
-    assert rot_deg < 0.1
-    assert is_rotation(T[:3, :3])
-
-    assert 2 <= len(calls) <= 6  # the start, then one a step
-    first = calls[0]
-    fixed = [first[name] for name in ("uv", "T", "z_vals", "rgb_m", "depth_m")]
-    at_start = dfslam.linearise(model, lm, scene.K, *fixed)
-    masks = (at_start.seen, at_start.geo)  # the rays the start pose saw
-    fixed[1] = T  # the pose returned
-    again = dfslam.linearise(model, lm, scene.K, *fixed, masks)
-    assert again.residuals().square().sum().item() == pytest.approx(loss, rel=1e-4)
-    for c in calls[1:]:  # the same pixels, samples and rays every step
-        assert torch.equal(c["uv"], first["uv"])
-        assert torch.equal(c["z_vals"], first["z_vals"])
-        assert all(torch.equal(a, b) for a, b in zip(c["masks"], masks))
-
-    adam = dataclasses.replace(cfg, tracker="adam", track_iters=12)
-    T_adam, _ = dfslam.track(model, adam, scene.K, colour, depth, start, torch.Generator())
-    adam_cm, _ = figures.pose_error(T_adam.double().numpy(), truth)
-    assert adam_cm > 10 * trans_cm
-
-
-def test_levenberg_marquardt_refuses_a_step_that_raises_the_loss_and_stops_when_still(
-        tiny_model, spy):
-    """With no damping left to shrink a bad step, every refused one keeps the pose; a step
-    under lm_tol ends the frame."""
-    scene, cfg, model = tiny_model
-    colour, depth, gt = tiny_frame(scene, 0)
-    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
-    spy("lm_step", lambda J, r, damping: torch.tensor([0.0, 0, 0, 0.3, 0, 0]))  # 17 degrees
-    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=3)
-    T, loss = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
-    torch.testing.assert_close(T, start)
-
-    steps = spy("lm_step", lambda J, r, damping: torch.full((6,), 1e-6))
-    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=10, lm_tol=1e-5)
-    dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
-    assert len(steps) == 1
-
-
-def test_lm_step_solves_marquardts_damped_normal_equations():
-    g = torch.Generator().manual_seed(0)
-    J = torch.randn(50, 6, generator=g, dtype=torch.float64)
-    r = torch.randn(50, generator=g, dtype=torch.float64)
-    gauss_newton = torch.linalg.lstsq(J, -r[:, None]).solution[:, 0]
-    torch.testing.assert_close(dfslam.lm_step(J, r, 0.0), gauss_newton)
-    H = J.T @ J
-    step = dfslam.lm_step(J, r, 2.0)
-    torch.testing.assert_close((H + 2.0 * torch.diag(H.diagonal())) @ step, -J.T @ r)
-
-
-def test_levenberg_marquardts_damping_starts_at_lm_damping_and_moves_tenfold(frame0_map, spy):
-    """lm_damping first; then a tenth of it after a kept step, ten times it after a refused
-    one (lm_tol 0: every step is taken, near the minimum some are refused)."""
-    scene, cfg, model = frame0_map
-    colour, depth, gt = tiny_frame(scene, 0)
-    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
-    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)
-    solves = spy("lm_step")
-    steps = dfslam.lm_steps(model, lm, scene.K, colour, depth, start, torch.Generator(), 10)
-    poses = [T.clone() for T, _ in steps]
-    dampings = [c["damping"] for c in solves]
-    assert dampings[0] == lm.lm_damping
-    kept = [not torch.equal(a, b) for a, b in zip(poses, poses[1:])]
-    assert any(kept)
-    assert not all(kept)
-    for k in range(len(dampings) - 1):
-        factor = 0.1 if kept[k] else 10.0
-        assert dampings[k + 1] == pytest.approx(dampings[k] * factor, rel=1e-12), k
-
-
-@pytest.mark.parametrize("tracker", ["lm", "adam"])
-def test_pixel_candidates_are_sized_by_the_valid_share_clear_of_the_border(tiny_model, spy,
-                                                                           tracker):
-    """The share of valid depth that sample_pixels sizes its candidates by is the share inside
-    the tracked region, not over the whole image, border included."""
-    scene, cfg, model = tiny_model
-    colour, depth, gt = tiny_frame(scene, 3)
-    H, W = depth.shape
-    e = cfg.track_edge // cfg.downscale
-    depth = depth.clone()
-    depth[e:H // 2] = 0  # the inner region's upper half has no depth, the border keeps it
-    inner = (depth[e:H - e, e:W - e] > 0).float().mean().item()
-    whole = (depth > 0).float().mean().item()
-    assert abs(inner - whole) > 0.05
-    calls = spy("sample_pixels")
-    c = dataclasses.replace(cfg, tracker=tracker, lm_iters=1, track_iters=1)
-    dfslam.track(model, c, scene.K, colour, depth, gt, torch.Generator())
-    assert calls[0]["valid_frac"] == pytest.approx(inner)
-
-
-def test_lm_step_refuses_what_it_cannot_solve_and_leaves_a_dead_component_still():
-    """No residual moves with the twist (no ray seen): None, not an exception, at any damping.
-    A column of zeros (a component nothing depends on): no step along it, the rest solved."""
-    r = torch.ones(50, dtype=torch.float64)
-    for damping in (0.0, 1e-3, 10.0):
-        assert dfslam.lm_step(torch.zeros(50, 6, dtype=torch.float64), r, damping) is None
-
-    g = torch.Generator().manual_seed(0)
-    J = torch.randn(50, 6, generator=g, dtype=torch.float64)
-    r = torch.randn(50, generator=g, dtype=torch.float64)
-    J[:, 2] = 0
-    step = dfslam.lm_step(J, r, 1e-3)
-    assert step[2] == 0
-    live = [0, 1, 3, 4, 5]
-    H = J[:, live].T @ J[:, live]
-    expected = torch.linalg.solve(H + 1e-3 * torch.diag(H.diagonal()), -J[:, live].T @ r)
-    torch.testing.assert_close(step[live], expected)
-
-
-def test_a_step_past_the_trust_region_is_shortened_as_a_whole():
-    short = torch.tensor([0.01, 0.0, 0.0, 0.0, 0.02, 0.0])
-    assert torch.equal(dfslam.shortened(short, 0.05, 0.0873), short)  # inside: as it is
-    long = torch.tensor([0.3, 0.0, -0.4, 0.0, 0.02, 0.0])  # 50 cm, 1.1 degrees
-    step = dfslam.shortened(long, 0.05, 0.0873)
-    assert step[:3].norm().item() == pytest.approx(0.05)
-    torch.testing.assert_close(step / step.norm(), long / long.norm())  # the same direction
-    turn = torch.tensor([0.0, 0.01, 0.0, 0.0, 0.0, 0.5])  # 29 degrees
-    assert dfslam.shortened(turn, 0.05, 0.0873)[3:].norm().item() == pytest.approx(0.0873)
-
-
-def displaced_start(gt):
-    """frame 0's true pose moved 1.5 cm and 1.2 degrees: where the LM tests start."""
-    xi = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01])
-    return gt @ dfslam.se3_exp(xi)
-
-
-def test_a_trials_rays_in_bound_count_only_the_start_pose_seen_ones(frame0_map, spy):
-    """The start sees half its rays; a trial that loses all of them from the bound but brings
-    in the other half is refused, though as many rays are in bound as before (and the step
-    lowers the loss: without the trial's loss of rays, the same step is kept)."""
-    scene, cfg, model = frame0_map
-    colour, depth, gt = tiny_frame(scene, 0)
-    start = displaced_start(gt)
-    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=1)
-    real = inspect.unwrap(dfslam.linearise)
-    swap = {"on": True}
-
-    def half_seen(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks=None):
-        first = torch.arange(len(uv)) < len(uv) // 2
-        if masks is None:  # the start: only the first half is seen
-            found = real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m)
-            masks = (found.seen & first, found.geo & first)
-            return real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks)
-        lin = real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, masks)
-        if swap["on"]:  # the trial: the seen half leaves the bound, the other comes in
-            lin = lin._replace(inside=~first)
-        return lin
-
-    spy("linearise", half_seen)
-    gen = torch.Generator()
-    T, _ = dfslam.track(model, lm, scene.K, colour, depth, start, gen)
-    torch.testing.assert_close(T, start)  # refused
-    swap["on"] = False
-    T, _ = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
-    assert not torch.equal(T, start)  # the same step, its rays in bound: kept
-
-
-def test_after_a_kept_step_the_next_is_solved_on_the_jacobian_at_the_new_pose(frame0_map,
-                                                                              spy):
-    """The Jacobian is made at the start, and again only after a kept step, from that step's
-    own linearisation; a refused step's next solve reuses the one it had."""
-    scene, cfg, model = frame0_map
-    colour, depth, gt = tiny_frame(scene, 0)
-    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)
-    real = inspect.unwrap(dfslam.linearise)
-    made = []
-
-    def recording(*args, **kwargs):
-        made.append(real(*args, **kwargs))
-        return made[-1]
-    spy("linearise", recording)
-    used = spy("jacobian")
-    steps = dfslam.lm_steps(model, lm, scene.K, colour, depth, displaced_start(gt),
-                            torch.Generator(), 5)
-    poses = [T.clone() for T, _ in steps]
-    kept = [not torch.equal(a, b) for a, b in zip(poses, poses[1:])]  # step 1, 2, ...
-    assert kept[0]
-    expected = [made[0]]
-    for k in range(len(kept) - 1):  # a next step follows step k + 1
-        if kept[k]:
-            expected.append(made[k + 1])
-    given = [c["lin"] for c in used]
-    assert len(given) == len(expected)
-    assert all(a is b for a, b in zip(given, expected))  # the very linearisations
-
-
-def test_a_step_without_a_solution_raises_the_damping_and_a_later_step_still_solves(
-        frame0_map, spy):
-    scene, cfg, model = frame0_map
-    colour, depth, gt = tiny_frame(scene, 0)
-    start = displaced_start(gt)
-    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=0.0)
-    real = inspect.unwrap(dfslam.lm_step)
-    answers = iter([None])
-
-    def first_unsolved(J, r, damping):
-        return next(answers, real(J, r, damping))
-    solves = spy("lm_step", first_unsolved)
-    steps = dfslam.lm_steps(model, lm, scene.K, colour, depth, start, torch.Generator(), 3)
-    poses = [T.clone() for T, _ in steps]
-    assert len(poses) == 4  # the start and three steps: the frame went on
-    torch.testing.assert_close(poses[1], start)  # the unsolved step moved nothing
-    dampings = [c["damping"] for c in solves]
-    assert dampings[1] == pytest.approx(10 * dampings[0], rel=1e-12)
-    assert not torch.equal(poses[2], start)  # the next one solved, and was kept
-
-
-def test_levenberg_marquardt_keeps_no_step_that_looks_away_from_the_map(tiny_model, spy):
-    """A step kept must leave lm_keep_seen of the start's seen rays inside the bound: asking
-    for more than all of them refuses every step, and a step past the trust region is taken
-    shortened to it."""
-    scene, cfg, model = tiny_model
-    colour, depth, gt = tiny_frame(scene, 0)
-    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
-    lm = dataclasses.replace(cfg, tracker="lm", lm_iters=3)
-    moved, _ = dfslam.track(model, lm, scene.K, colour, depth, start, torch.Generator())
-    assert not torch.equal(moved, start)
-    never = dataclasses.replace(lm, lm_keep_seen=1.01)
-    T, loss = dfslam.track(model, never, scene.K, colour, depth, start, torch.Generator())
-    torch.testing.assert_close(T, start)
-
-    leap = torch.tensor([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])  # 2 m forward
-    spy("lm_step", lambda J, r, damping: leap)
-    trials = spy("linearise")
-    dfslam.track(model, dataclasses.replace(lm, lm_iters=1), scene.K, colour, depth, start,
-                 torch.Generator())
-    moved_by = (trials[1]["T"][:3, 3] - start[:3, 3]).norm().item()  # the trial pose's move
-    assert moved_by == pytest.approx(lm.lm_max_trans, rel=1e-3)
-
-
 def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(tiny_model):
-    """untracked names why a frame cannot be tracked; both trackers then return the guess
-    without a loss rather than raise; its line says so."""
+    """untracked names why a frame cannot be tracked; Adam there keeps the guess rather than
+    raise; its line says so."""
     scene, cfg, model = tiny_model
     colour, depth, gt = tiny_frame(scene, 2)
     bound = model.geo.bound
@@ -1526,19 +1089,12 @@ def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(
     away[:3, 3] += torch.tensor([10.0, 0.0, 0.0])  # 10 m aside: every surface point outside
     assert dfslam.untracked(bound, cfg, scene.K, depth, away) == "out of bound"
 
-    for tracker in ("lm", "adam"):
-        c = dataclasses.replace(cfg, tracker=tracker)
-        T, loss = dfslam.track(model, c, scene.K, colour, depth, away, torch.Generator())
-        assert loss is None or tracker == "adam"  # Adam's loss there is 0: nothing is seen
-        torch.testing.assert_close(T, away)
+    T, loss, _ = dfslam.track(model, cfg, scene.K, colour, depth, away, torch.Generator())
+    assert loss == 0  # nothing is seen: every term is empty
+    torch.testing.assert_close(T, away)
 
     step = dfslam.Step(away, None, None, 0.001, 0.0, None, "out of bound")
     assert "track out of bound" in dfslam.frame_line(2, 40, step, 10.0, 60)
-
-    est = np.stack([away.double().numpy()] * 3)  # the tracking figure of such a frame: none
-    assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is None
-    est[:] = scene.poses[:3]
-    assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], est, 2) is not None
 
 
 def test_a_frame_with_some_surface_inside_the_bound_is_tracked(tiny_model):
@@ -1571,7 +1127,7 @@ def test_a_run_whose_frames_see_nothing_warns_once_naming_the_bound(tmp_path):
                     track_pixels=100, map_pixels=200)
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
     lines = []
-    metrics, _, est = dfslam.run(cfg, scene, str(tmp_path), log=lines.append)
+    est = dfslam.run(cfg, scene, str(tmp_path), log=lines.append).poses
     warnings = [line for line in lines if line.startswith("warning")]
     assert len(warnings) == 1
     assert "[[-1.0, -0.8], [-0.1, 0.1], [1.15, 1.35]]" in warnings[0]
@@ -1579,13 +1135,6 @@ def test_a_run_whose_frames_see_nothing_warns_once_naming_the_bound(tmp_path):
     assert all("track out of bound" in line for line in frames[1:])
     for n in range(2, 4):  # each keeps its constant-velocity guess: frame 0's pose
         np.testing.assert_allclose(est[n], est[0], atol=1e-6)
-
-
-def test_the_tracker_is_adam_or_lm_and_lm_counts_its_own_iterations():
-    with pytest.raises(dfslam.InputError, match="tracker is 'adam' or 'lm'"):
-        dfslam.as_config({"tracker": "sgd"})
-    cfg = dfslam.as_config({"tracker": "lm", "lm_iters": 3, "track_iters": 12})
-    assert [dfslam.track_iters(cfg, n) for n in (1, 3, 4)] == [15, 15, 3]
 
 
 # ---- Sec. 3.3: mapping -----------------------------------------------------------------------
@@ -1865,13 +1414,14 @@ def boundless_map():
     return types.SimpleNamespace(geo=types.SimpleNamespace(bound=everywhere))
 
 
-def fake_slam(spy, n, truth=None, **changes):
-    """dfslam.slam over n blank frames, tracking replaced by 'return the true pose' (or the
-    guess) and mapping by 'keep the pose' -> the calls of each."""
-    def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
+def fake_slam(spy, n, truth=None, tracker=None, **changes):
+    """dfslam.slam over n blank frames, dfslam.track replaced by 'return the true pose' (or the
+    guess) and mapping by 'keep the pose' -> the calls of each. tracker: what slam is given
+    (None: dfslam.track, the fake)."""
+    def track(model, cfg, K, colour, depth, T_init, gen, n=0):
         if truth is None:
-            return T_init, 0.0
-        return truth[len(tracked)], 0.0
+            return T_init, 0.0, 1
+        return truth[len(tracked)], 0.0, 1
 
     def map_keyframe(model, cfg, K, keyframes, frame, gen):
         return frame.c2w, 0.0
@@ -1881,7 +1431,7 @@ def fake_slam(spy, n, truth=None, **changes):
     T0 = torch.eye(4) if truth is None else truth[0]
     cfg = small_cfg(track_edge=0, **changes)
     steps = dfslam.slam(boundless_map(), cfg, (8.0, 8.0, 3.5, 3.5), frames, T0, None,
-                        n_frames=n, depth_scale=1000.0)
+                        n_frames=n, depth_scale=1000.0, tracker=tracker or dfslam.track)
     return list(steps), tracked, mapped
 
 
@@ -1912,15 +1462,16 @@ def test_after_a_frame_it_could_not_track_the_loop_starts_without_a_velocity(spy
     truth = [T.float() for T in truth]
     tracked_frames = iter([1, 2, 4, 5])
 
-    def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
-        return truth[next(tracked_frames)], 0.0
+    def track(model, cfg, K, colour, depth, T_init, gen, n=0):
+        return truth[next(tracked_frames)], 0.0, 1
     calls = spy("track", track)
     spy("map_keyframe", lambda model, cfg, K, keyframes, frame, gen: (frame.c2w, 0.0))
     full = (torch.zeros(8, 8, 3), torch.ones(8, 8))
     blank = (torch.zeros(8, 8, 3), torch.zeros(8, 8))
     frames = [full, full, full, blank, full, full]
     steps = list(dfslam.slam(boundless_map(), small_cfg(track_edge=0), (8.0, 8.0, 3.5, 3.5),
-                             frames, truth[0], None, n_frames=6, depth_scale=1000.0))
+                             frames, truth[0], None, n_frames=6, depth_scale=1000.0,
+                             tracker=dfslam.track))
     assert steps[3].untracked == "no depth"
     torch.testing.assert_close(steps[3].pose, truth[3], atol=1e-5, rtol=0)  # its guess
     starts = [c["T_init"] for c in calls]  # frames 1, 2, 4, 5
@@ -1937,45 +1488,32 @@ def test_a_frame_none_of_whose_drawn_rays_is_seen_is_out_of_bound_and_ends_the_v
         truth.append(truth[-1] @ A)
     truth = [T.float() for T in truth]
 
-    def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
-        n = len(calls)  # frames 1, 2, 3 call in turn
+    def track(model, cfg, K, colour, depth, T_init, gen, n=0):
         if n == 2:
-            return T_init, None
-        return truth[n], 0.0
+            return T_init, None, 0
+        return truth[n], 0.0, 1
     calls = spy("track", track)
     spy("map_keyframe", lambda model, cfg, K, keyframes, frame, gen: (frame.c2w, 0.0))
     frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 4
     steps = list(dfslam.slam(boundless_map(), small_cfg(track_edge=0), (8.0, 8.0, 3.5, 3.5),
-                             frames, truth[0], None, n_frames=4, depth_scale=1000.0))
+                             frames, truth[0], None, n_frames=4, depth_scale=1000.0,
+                             tracker=dfslam.track))
     assert [step.untracked for step in steps] == ["", "", "out of bound", ""]
     assert steps[2].track_loss is None
     torch.testing.assert_close(calls[2]["T_init"], steps[2].pose)  # frame 3: no velocity
 
 
-def test_frames_without_a_tracked_velocity_prior_are_tracked_longer(spy):
-    """Frames 1..warmup_frames take warmup_factor x track_iters (frame 0 is not tracked);
-    warmup_frames 0 is the paper's fixed count."""
-    expected = {
-        3: [50, 50, 50, 10, 10, 10],
-        1: [50, 10, 10, 10, 10, 10],
-        0: [10, 10, 10, 10, 10, 10],  # the paper
-    }
-    for warmup, expect in expected.items():
-        _, tracked, _ = fake_slam(spy, 7, tracker="adam", track_iters=10,
-                                  warmup_frames=warmup, warmup_factor=5)
-        assert [c["iters"] for c in tracked] == expect
-
-
-def test_track_runs_exactly_the_iterations_it_is_given(tiny_model, spy):
+def test_track_runs_track_iters_on_every_frame_alike_and_says_so(tiny_model, spy):
+    """The paper's count: track_iters iterations whatever the frame (n), each a loss."""
     scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     calls = spy("frame_loss")
     colour, depth, T = tiny_frame(scene, 1)
     g = torch.Generator().manual_seed(0)
-    for iters, expect in ((None, cfg.track_iters), (3, 3)):
+    for iters, n in ((cfg.track_iters, 1), (3, 1), (3, 5)):
         calls.clear()
-        dfslam.track(model, cfg, scene.K, colour, depth, T, g, iters)
-        assert len(calls) == expect
+        c = dataclasses.replace(cfg, track_iters=iters)
+        _, _, ran = dfslam.track(model, c, scene.K, colour, depth, T, g, n)
+        assert len(calls) == ran == iters
 
 
 @pytest.mark.parametrize("n,mapped", [
@@ -1990,8 +1528,8 @@ def test_every_map_every_th_frame_and_the_last_are_mapped(spy, n, mapped):
 
 
 def test_a_frame_without_depth_is_not_mapped_and_the_loop_goes_on(spy):
-    def track(model, cfg, K, colour, depth, T_init, gen, iters=None):
-        return T_init, None
+    def track(model, cfg, K, colour, depth, T_init, gen, n=0):
+        return T_init, None, 0
 
     def map_keyframe(model, cfg, K, keyframes, frame, gen):
         return frame.c2w, 0.0
@@ -2001,7 +1539,8 @@ def test_a_frame_without_depth_is_not_mapped_and_the_loop_goes_on(spy):
     frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 4 + [blank]
     cfg = small_cfg(map_every=4, track_edge=0)
     steps = list(dfslam.slam(boundless_map(), cfg, (8.0, 8.0, 3.5, 3.5), frames,
-                             torch.eye(4), None, n_frames=5, depth_scale=1000.0))
+                             torch.eye(4), None, n_frames=5, depth_scale=1000.0,
+                             tracker=dfslam.track))
     assert len(steps) == 5
     assert len(mapped) == 1  # frame 4 (the last) has no depth
     assert steps[4].track_loss is None
@@ -2012,65 +1551,11 @@ def test_a_frame_without_depth_is_not_mapped_and_the_loop_goes_on(spy):
 def slam_at_T0(calls):
     """slam standing in for the loop: every frame at T0 (recorded in calls), nothing tracked
     or mapped."""
-    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
         calls.append(T0)
         for _ in frames:
             yield dfslam.Step(T0, None, None, 0.0, 0.0)
     return loop
-
-
-def random_poses(rng, n):
-    """n random rigid motions (n, 4, 4), numpy."""
-    poses = np.tile(np.eye(4), (n, 1, 1))
-    poses[:, :3, :3] = Rotation.random(n, random_state=rng).as_matrix()
-    poses[:, :3, 3] = rng.normal(size=(n, 3))
-    return poses
-
-
-def test_the_final_trajectory_holds_the_refined_keyframes_and_carries_the_frames_between():
-    rng = np.random.default_rng(0)
-    tracked = random_poses(rng, 10)
-    refined = dict(zip((2, 6, 8), random_poses(rng, 3)))
-    final = dfslam.final_trajectory(tracked, refined)
-    for n in (2, 6, 8):
-        np.testing.assert_array_equal(final[n], refined[n])
-    np.testing.assert_array_equal(final[:2], tracked[:2])  # before any keyframe: as tracked
-    before = np.linalg.inv(tracked[8]) @ tracked[9]
-    after = np.linalg.inv(final[8]) @ final[9]
-    np.testing.assert_allclose(after, before, atol=1e-12)  # after the last: moved with it
-    unmoved = {n: tracked[n] for n in (2, 6, 8)}
-    np.testing.assert_allclose(dfslam.final_trajectory(tracked, unmoved), tracked, atol=1e-12)
-
-    # All keyframes moved by one rigid motion: every frame moves by it.
-    motion = random_poses(rng, 1)[0]
-    moved = {n: motion @ tracked[n] for n in (2, 6, 8)}
-    np.testing.assert_allclose(dfslam.final_trajectory(tracked, moved)[2:],
-                               motion @ tracked[2:], atol=1e-9)  # from the first keyframe on
-
-    # Keyframe 2 kept, keyframe 6 shifted by d: frames 3, 4, 5 shift by 1/4, 2/4, 3/4 of d.
-    d = np.array([0.4, -0.2, 0.1])
-    shifted = {n: tracked[n].copy() for n in (2, 6, 8)}
-    shifted[6][:3, 3] += d
-    final = dfslam.final_trajectory(tracked, shifted)
-    for n in (3, 4, 5):
-        np.testing.assert_allclose(final[n][:3, :3], tracked[n][:3, :3], atol=1e-12)
-        np.testing.assert_allclose(final[n][:3, 3], tracked[n][:3, 3] + (n - 2) / 4 * d,
-                                   atol=1e-12)
-
-
-def test_blending_two_poses_moves_along_the_line_and_turns_along_the_shortest_arc():
-    rng = np.random.default_rng(1)
-    A, B = random_poses(rng, 2)
-    np.testing.assert_allclose(dfslam.blend_poses(A, B, 0.0), A, atol=1e-12)
-    np.testing.assert_allclose(dfslam.blend_poses(A, B, 1.0), B, atol=1e-9)
-    C = dfslam.blend_poses(A, B, 0.3)
-    np.testing.assert_allclose(C[:3, 3], 0.7 * A[:3, 3] + 0.3 * B[:3, 3], atol=1e-12)
-    angle = Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude()
-    to_a = Rotation.from_matrix(A[:3, :3].T @ C[:3, :3]).magnitude()
-    to_b = Rotation.from_matrix(C[:3, :3].T @ B[:3, :3]).magnitude()
-    assert to_a == pytest.approx(0.3 * angle)
-    assert to_b == pytest.approx(0.7 * angle)  # on the arc: the two parts sum to the whole
-    np.testing.assert_allclose(C[3], [0, 0, 0, 1])
 
 
 def test_each_mapping_reports_every_keyframes_pose_as_the_windows_left_it(tiny_model):
@@ -2078,8 +1563,8 @@ def test_each_mapping_reports_every_keyframes_pose_as_the_windows_left_it(tiny_m
     holds frames 0, 4 and 5, frame 4 moved by frame 5's window, and no other Step a dict."""
     scene, cfg, model = tiny_model
     model = copy.deepcopy(model)
-    cfg = dataclasses.replace(cfg, joint_after=0, map_iters=5, map_iters_first=10, lm_iters=1,
-                              warmup_frames=0)
+    cfg = dataclasses.replace(cfg, joint_after=0, map_iters=5, map_iters_first=10,
+                              track_iters=1)
     frames = [dfslam.read_frame(scene, i) for i in range(6)]
     T0 = torch.tensor(scene.poses[0], dtype=torch.float32)
     steps = list(dfslam.slam(model, cfg, scene.K, frames, T0, torch.Generator().manual_seed(0),
@@ -2092,8 +1577,10 @@ def test_each_mapping_reports_every_keyframes_pose_as_the_windows_left_it(tiny_m
     assert (last[4] - steps[4].pose).abs().max() > 1e-6  # refined since it was tracked
 
 
-def test_the_run_writes_the_tracked_poses_frame_by_frame_and_the_final_ones_at_the_end(
-        spy, tmp_path):
+def test_the_run_writes_each_frame_as_tracked_and_returns_the_keyframes_as_refined(spy,
+                                                                                  tmp_path):
+    """traj_est.txt is the trajectory as tracked, a line a frame as it comes; the keyframes'
+    poses as the last window left them go to Run.keyframes, not to the trajectory."""
     scene = dfslam.load_scene(TINY)
     cfg = dfslam.as_config({**scene.config, "frames": 3, "device": "cpu"})
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
@@ -2101,24 +1588,23 @@ def test_the_run_writes_the_tracked_poses_frame_by_frame_and_the_final_ones_at_t
     moved = gt[0].clone()
     moved[:3, 3] += 0.01  # a later window moves keyframe 0 by 1 cm along each axis
 
-    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
         yield dfslam.Step(gt[0], None, 0.1, 0.0, 0.0, {0: gt[0]})
-        written = (tmp_path / "traj_tracked.txt").read_text().splitlines()
+        written = (tmp_path / "traj_est.txt").read_text().splitlines()
         assert len(written) == 1  # flushed before the next frame
         yield dfslam.Step(gt[1], 0.1, None, 0.0, 0.0)
         yield dfslam.Step(gt[2], 0.1, 0.1, 0.0, 0.0, {0: moved, 2: gt[2]})
     spy("slam", loop)
-    metrics, _, est = dfslam.run(cfg, scene, str(tmp_path), log=quiet)
+    result = dfslam.run(cfg, scene, str(tmp_path), log=quiet)
 
-    tracked = np.loadtxt(tmp_path / "traj_tracked.txt")[:, 1:4]
-    np.testing.assert_allclose(tracked, scene.poses[:3, :3, 3], atol=1e-6)
-    final = np.loadtxt(tmp_path / "traj_est.txt")[:, 1:4]
-    np.testing.assert_allclose(final[0], scene.poses[0, :3, 3] + 0.01, atol=1e-6)  # refined
-    np.testing.assert_allclose(final[1], scene.poses[1, :3, 3] + 0.005, atol=1e-6)  # half-way
-    np.testing.assert_allclose(final[2], scene.poses[2, :3, 3], atol=1e-6)  # its own keyframe
-    np.testing.assert_allclose(est[:, :3, 3], final, atol=1e-6)
-    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(0, abs=1e-4)
-    assert metrics["ate_rmse_cm"] > 0.1
+    written = np.loadtxt(tmp_path / "traj_est.txt")[:, 1:4]
+    np.testing.assert_allclose(written, scene.poses[:3, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(result.poses, scene.poses[:3], atol=1e-6)
+    assert sorted(result.keyframes) == [0, 2]
+    np.testing.assert_allclose(result.keyframes[0], moved.double().numpy())
+    assert result.metrics["ate_rmse_cm"] == pytest.approx(0, abs=1e-4)
+    assert not any(key.startswith("tracked_") for key in result.metrics)
+    assert not (tmp_path / "traj_tracked.txt").exists()
 
 
 @pytest.mark.parametrize("poses", [True, False])
@@ -2385,7 +1871,7 @@ SCENE_JSON = {
     ("bound misses camera", "does not contain the first camera"),
     ("bad bound", "'bound' is not [[xmin, xmax]"),
     ("unknown key", "'focal'"),
-    ("unknown config key", "unknown config key(s) ['track_iter']"),
+    ("unknown config key", "unknown key(s) ['track_iter'] (from another version"),
     ("bad loss weights", "sdf_centre"),
     ("one basis level short", "one value a level"),
     ("not json", "not JSON"),
@@ -2582,19 +2068,48 @@ def test_traj_est_carries_each_frames_own_timestamp_with_a_stride(spy, tmp_path)
     assert gt_stamps == stamps
 
 
-def test_mapping_ms_an_iteration_counts_frame_0s_first_iterations():
-    cfg = dataclasses.replace(small_cfg(), map_iters_first=100, map_iters=10, tracker="adam",
-                              track_iters=5, warmup_frames=1, warmup_factor=3)
+def test_mapping_ms_an_iteration_counts_frame_0s_first_iterations_and_tracking_the_trackers():
+    """Tracking's iterations are those each Step says its tracker ran; mapping's, frame 0's
+    map_iters_first and map_iters for each later mapping."""
+    cfg = dataclasses.replace(small_cfg(), map_iters_first=100, map_iters=10, track_iters=5)
     eye = torch.eye(4)
     steps = [
         dfslam.Step(eye, None, 0.5, 0.0, 1.0),  # frame 0: 100 mapping iterations in 1 s
-        dfslam.Step(eye, 0.1, None, 0.3, 0.0),  # frame 1: 15 tracking iterations (warm-up)
-        dfslam.Step(eye, 0.1, 0.2, 0.1, 0.5),  # frame 2: 5 tracking and 10 mapping iterations
+        dfslam.Step(eye, 0.1, None, 0.3, 0.0, None, "", 15),  # frame 1: 15 tracking iterations
+        dfslam.Step(eye, 0.1, 0.2, 0.1, 0.5, None, "", 5),  # frame 2: 5 tracking, 10 mapping
     ]
     m = dfslam.speed_metrics(cfg, steps, wall=2.0)
     assert m["map_ms_per_iter"] == pytest.approx(1500 / 110)
     assert m["track_ms_per_iter"] == pytest.approx(400 / 20)
     assert m["fps"] == pytest.approx(1.5)
+
+
+def test_the_command_tracks_by_the_papers_adam_each_frame_told_its_number(spy, tmp_path):
+    """python dfslam.py is the paper's method: slam's tracker is dfslam.track, called for
+    frames 1, 2 with their numbers and running the scene's track_iters each (no warm-up); the
+    map it saves has the authors' linear geometry decoder."""
+    assert inspect.signature(dfslam.slam).parameters["tracker"].default is dfslam.track
+    real = inspect.unwrap(dfslam.slam)
+    called = []
+
+    def slam(*args, tracker, **kwargs):
+        def recorded(*args):
+            pose, loss, iters = tracker(*args)
+            called.append((tracker, args[-1], iters))
+            return pose, loss, iters
+        return real(*args, tracker=recorded, **kwargs)
+    spy("slam", slam)
+    flags = ["--frames", "3", "--map-iters-first", "5", "--map-iters", "1", "--device", "cpu"]
+    assert dfslam.main(["--scene", TINY, "--out", str(tmp_path), *flags]) == 0
+    assert [n for _, n, _ in called] == [1, 2]
+    assert all(t is dfslam.track for t, _, _ in called)
+    assert [iters for _, _, iters in called] == [12, 12]  # data/tiny's track_iters
+    config = json.load(open(tmp_path / "config.json"))
+    assert config["geo_hidden"] == 0
+    assert config["tools"] == {}  # none of ours
+    model, _, _ = reconstruct.load_map(str(tmp_path / "map.pt"))
+    assert isinstance(model.geo_decoder, torch.nn.Linear)
+    assert model.geo_decoder.bias is None
 
 
 def test_slow_command_line_is_deterministic_and_writes_outputs(tmp_path, capsys):
@@ -2641,7 +2156,7 @@ def test_slow_what_a_run_wrote_survives_a_failed_evaluation(tmp_path, monkeypatc
     metrics = json.load(open(tmp_path / "metrics.json"))
     assert metrics["n_frames"] == 3
     assert "ate_rmse_cm" in metrics
-    model, cfg, poses = dfslam.load_map(str(tmp_path / "map.pt"))  # the map is kept too
+    model, cfg, poses = reconstruct.load_map(str(tmp_path / "map.pt"))  # the map is kept too
     assert cfg.frames == 3
     assert cfg.map_iters_first == 10
     assert poses.shape == (3, 4, 4)
@@ -2669,15 +2184,6 @@ def test_a_bad_flag_exits_2_and_says_which(capsys, args, message):
     assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("floor", ["0", "-0.001"])
-def test_a_depth_noise_floor_that_is_not_positive_exits_2_naming_it(capsys, floor):
-    """sigma = a + b (D - c)^2 with a <= 0 makes a weight 1 / sigma^2 infinite (or negative)."""
-    assert dfslam.main(["--scene", TINY, "--depth-noise", floor, "0.0019", "0.4"]) == 2
-    err = capsys.readouterr().err
-    assert "depth_noise" in err and "a > 0" in err
-    assert len(err.strip().splitlines()) == 1
-
-
 def test_an_unavailable_device_exits_2(capsys):
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
@@ -2696,7 +2202,9 @@ def test_every_config_field_is_a_flag_with_its_comment_as_help():
     assert args.shared_grids is True
     assert args.basis_dims == [9, 9]
     assert args.map_weights == [1.0, 2.0, 3.0, 4.0, 5.0]
-    assert "points in this many batches" in " ".join(text.split())  # lookup_split's comment
+    source = open(dfslam.__file__).read()
+    comment = re.search(r"\n    lookup_split: int = \d+  # (.*)\n", source).group(1)
+    assert comment in " ".join(text.split())  # lookup_split's comment, as the file has it
 
 
 def test_the_parser_builds_when_the_file_is_pasted_into_a_notebook():
@@ -2744,7 +2252,7 @@ def test_each_cell_pasted_in_order_uses_only_what_the_cells_above_define():
     """Run dfslam.py's code cells one at a time, as a notebook does: every function a cell
     defines calls only what this cell and the cells above have defined."""
     cells = [text for kind, text in file_cells() if kind == "code"]
-    assert len(cells) >= 40
+    assert len(cells) >= 30  # 36 since Levenberg-Marquardt moved to data/lm_tracker.py
     top_level = {name for name in vars(dfslam) if not name.startswith("__")}
     namespace = {"__name__": "notebook"}
     for k, cell in enumerate(cells):
@@ -2843,7 +2351,7 @@ def test_every_cell_is_short_enough_to_see_whole_and_sections_open_with_markdown
         limit = 90 if "class Config:" in text else 80
         assert len(text.splitlines()) <= limit, (kind, first)
     headings = [text for kind, text in cells if kind == "markdown" and text.startswith("#")]
-    assert len(headings) >= 20
+    assert len(headings) >= 15  # 19 since Levenberg-Marquardt moved to data/lm_tracker.py
     for section in ("Sec. 3.1", "Sec. 3.2", "Sec. 3.3", "Data", "The command line"):
         assert any(section in text.splitlines()[0] for text in headings), section
 
@@ -2941,7 +2449,7 @@ def test_a_frame_without_depth_says_so_and_only_out_of_bound_frames_warn(spy, tm
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
 
     def loop(whys):
-        def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale):
+        def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
             for why, _ in zip(whys, frames):
                 yield dfslam.Step(T0, None, None, 0.0, 0.0, None, why)
         return slam
@@ -2989,7 +2497,7 @@ def test_help_lists_the_flags_in_configs_sections():
     parser = dfslam.build_parser()
     groups = {group.title: [a.dest for a in group._group_actions]
               for group in parser._action_groups}
-    _, sections = dfslam.field_notes()
+    _, sections = dfslam.field_notes(dfslam.Config)
     for f in dataclasses.fields(dfslam.Config):
         assert f.name in groups[sections[f.name]]
     titles = [title.split(" (")[0] for title in groups]
@@ -3040,38 +2548,722 @@ def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model, mon
 def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
     """Same seed: the lookup is bit-identical on any thread count (its split is fixed, a test
     above); the decoders' BLAS reductions are not, by 1 ulp, and 9 frames of optimisation
-    amplify that ulp to 0.11 mm (Levenberg-Marquardt, the scene's settings; Adam: up to
-    0.16 mm), not 0. On a map too young to track (20 first iterations: 7 cm off), an ulp can
-    flip Levenberg-Marquardt's accept test, and the runs part by up to 1.3 cm (measured)."""
+    amplify that ulp to a fraction of a millimetre (Adam, the scene's settings: up to
+    0.16 mm measured), not 0."""
     before = torch.get_num_threads()
     traj = {}
     try:
         for threads in (1, 3):
             torch.set_num_threads(threads)
             out = tmp_path / str(threads)
-            assert dfslam.main(["--scene", TINY, "--frames", "9", "--warmup-frames", "0",
-                                "--device", "cpu", "--out", str(out)]) == 0
-            traj[threads] = np.loadtxt(out / "traj_tracked.txt")[:, 1:4]
+            assert dfslam.main(["--scene", TINY, "--frames", "9", "--device", "cpu",
+                                "--out", str(out)]) == 0
+            traj[threads] = np.loadtxt(out / "traj_est.txt")[:, 1:4]
     finally:
         torch.set_num_threads(before)
     assert np.abs(traj[1] - traj[3]).max() < 5e-4  # metres
 
 
-def test_map_pt_keeps_the_runs_own_config_so_load_map_rebuilds_a_non_default_run(tmp_path):
-    cfg = dataclasses.replace(small_cfg(), geo_hidden=0, basis_dims=(6, 6, 6),
-                              basis_resos=(16, 24, 32), freq_bands=(2.0, 4.0, 8.0),
-                              coeff_reso=8, shared_grids=True)
-    bound = [[-1.0, 1.0], [-0.5, 0.5], [0.0, 2.0]]
-    torch.manual_seed(0)
-    model = dfslam.SceneModel(cfg, bound)
-    est = np.tile(np.eye(4), (3, 1, 1))
-    dfslam.save_map(str(tmp_path / "map.pt"), model, cfg, est)
-    loaded, cfg2, poses = dfslam.load_map(str(tmp_path / "map.pt"))
-    assert cfg2 == cfg
-    assert np.array_equal(poses, est)
-    x = torch.rand(20, 3) * 0.5
-    with torch.no_grad():
-        torch.testing.assert_close(loaded.sdf(x), model.sdf(x))
+# ---- data/lm_tracker.py: Levenberg-Marquardt tracking, depth-noise weights, a warm-up --------
+LM_DEFAULTS = [
+    ("tracker", "lm", "ours"),  # measured against the authors' Adam: README
+    ("lm_iters", 3, "ours"),
+    ("lm_damping", 1e-3, "ours"),
+    ("lm_tol", 1e-5, "ours"),
+    ("lm_max_trans", 0.05, "ours"),
+    ("lm_max_rot", 0.0873, "ours"),  # 5 degrees
+    ("lm_keep_seen", 0.9, "ours"),
+    ("depth_noise", (1.0, 0.0, 0.0), "ours"),  # b = 0: every ray alike, as the paper
+    ("warmup_frames", 0, "ours"),  # none: the paper's count
+    ("warmup_factor", 5, "ours"),
+]
+FLAT = lm_tracker.LMConfig.depth_noise  # the default depth noise: every ray weighs alike
+KINECT = (0.0012, 0.0019, 0.4)  # the Kinect's sigma = a + b (D - c)^2 (Nguyen et al.)
+
+
+@pytest.mark.parametrize("name,value,source", LM_DEFAULTS, ids=[row[0] for row in LM_DEFAULTS])
+def test_our_trackers_defaults_each_say_they_are_ours(name, value, source):
+    check_default(lm_tracker.LMConfig, name, value, source)
+
+
+def test_the_tracker_is_adam_or_lm_and_the_warm_up_multiplies_either_ones_iterations():
+    sgd = dfslam.as_settings(lm_tracker.LMConfig, {"tracker": "sgd"}, "here")
+    with pytest.raises(dfslam.InputError, match="here: tracker is 'adam' or 'lm', not 'sgd'"):
+        lm_tracker.check(sgd, "here")
+    lm = lm_tracker.LMConfig(lm_iters=3, warmup_frames=3, warmup_factor=5)
+    assert [lm_tracker.frame_iters(lm, 3, n) for n in (1, 3, 4)] == [15, 15, 3]
+    assert [lm_tracker.frame_iters(lm, 12, n) for n in (0, 2, 9)] == [12, 60, 12]
+    assert lm_tracker.KINECT_NOISE == KINECT
+
+
+def test_noise_weights_are_inverse_variances_of_mean_one_over_the_rays_kept():
+    """A ray's weight is 1 / sigma(D)^2 for sigma = a + b (D - c)^2 (Kinect's model with
+    Nguyen et al.'s numbers), divided by the mean over the depth terms' rays: a weighted mean
+    whose weights average 1, so the lambdas of Eq. (11) keep their meaning. b = 0: all 1."""
+    D = torch.tensor([0.8, 1.0, 2.0, 3.0, 0.0])
+    geo = torch.tensor([True, True, True, True, False])
+    sigma = [0.0012 + 0.0019 * (d - 0.4) ** 2 for d in D.tolist()]
+    inverse = [1 / s ** 2 for s in sigma]
+    mean = sum(inverse[:4]) / 4
+    w = lm_tracker.noise_weights(D, geo, KINECT)
+    assert np.allclose(w.tolist(), [i / mean for i in inverse], rtol=1e-5)
+    assert w[geo].mean().item() == pytest.approx(1.0, rel=1e-6)
+    assert w[2] / w[3] == pytest.approx((sigma[3] / sigma[2]) ** 2, rel=1e-5)  # far counts less
+    assert lm_tracker.noise_weights(D, geo, FLAT).tolist() == [1.0] * 5
+    nothing = torch.zeros(5, dtype=torch.bool)
+    assert lm_tracker.noise_weights(D, nothing, KINECT).isfinite().all()
+
+
+def test_depth_noise_weights_the_residuals_measured_against_the_depth_only():
+    """Eq. (8) and (10) as residuals become weighted means with noise_weights' weights; the
+    colour and free-space residuals, which do not hold D, are as they were."""
+    g = torch.Generator().manual_seed(6)
+    R, S, tr = 6, 30, 0.06
+    D = 0.5 + 2.5 * torch.rand(R, generator=g)
+    z = torch.sort(torch.rand(R, S, generator=g) * 1.2 * D[:, None], -1).values
+    sdf = torch.randn(R, S, generator=g)
+    rgb = torch.rand(R, 3, generator=g)
+    C = torch.rand(R, 3, generator=g)
+    depth = D + 0.01 * torch.randn(R, generator=g)
+    valid = torch.tensor([True, True, False, True, True, True])
+    seen = torch.ones(R, dtype=torch.bool)
+    w = lm_tracker.noise_weights(D, valid, KINECT)
+
+    def term(k, noise):  # Eq. (11) with term k's weight 1, the others 0: that term alone
+        only = dfslam.Losses(*[float(j == k) for j in range(5)])
+        parts = lm_tracker.residuals(rgb, depth, sdf, z, C, D, seen, valid, tr=tr,
+                                     centre_band=0.4, weights=only, noise=noise)
+        return sum(part.square().sum().item() for part in parts)
+    expect = [
+        ((C - rgb) ** 2).mean().item(),
+        (w * (D - depth) ** 2)[valid].mean().item(),
+        *slow_sdf_terms(z, D, sdf, valid, tr, w.tolist()),
+    ]
+    weighed = [term(k, KINECT) for k in range(5)]
+    flat = [term(k, FLAT) for k in range(5)]
+    assert np.allclose(weighed, expect, rtol=1e-5, atol=1e-12)
+    assert weighed[0] == flat[0]  # colour
+    assert weighed[2] == flat[2]  # free space
+    assert weighed[1] != pytest.approx(flat[1], rel=1e-3)  # it does weigh
+
+
+def lm_problem(tiny_model, dtype=torch.float32, **changes):
+    """Frame 0 of data/tiny, 200 of its pixels with fixed samples, the map fitted to it, and a
+    pose 1.5 cm and 1.4 degrees off its true one, all in dtype."""
+    scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(cfg, **changes)
+    colour, depth, gt = tiny_frame(scene, 0)
+    g = torch.Generator().manual_seed(1)
+    uv = dfslam.sample_pixels((depth > 0)[None], 200, 1.0, g, edge=4)[0]
+    rgb_m = colour[uv[:, 1], uv[:, 0]].to(dtype)
+    depth_m = depth[uv[:, 1], uv[:, 0]].to(dtype)
+    z = dfslam.sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
+                        halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=g)
+    off = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01], dtype=dtype)
+    T = gt.to(dtype) @ dfslam.se3_exp(off)
+    return cfg, scene.K, uv, T, z, rgb_m, depth_m
+
+
+@pytest.mark.parametrize("noise", [FLAT, KINECT])
+def test_the_residuals_squares_sum_to_eq_11_as_the_loss_terms_give_it(tiny_model, noise):
+    """linearise's residuals at a pose: their squares sum to Eq. (11) of the rays rendered
+    there, term by term; with depth noise, Eq. (8) and (10) weighed ray by ray."""
+    scene, _, model = tiny_model
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model)
+    lin = lm_tracker.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, noise)
+    assert lin.per_ray().shape == (200, 4)
+    assert lin.per_sample.shape == z.shape
+
+    rays_o, rays_d = dfslam.pixel_rays(uv.float(), K, T.expand(200, 4, 4))
+    rgb, depth, sdf = dfslam.render_rays(model, rays_o, rays_d, z, beta=cfg.beta,
+                                         detach_color_weights=True)
+    seen, geo = dfslam.rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth,
+                                 cfg.track_outlier)
+    terms = dfslam.loss_terms(rgb, depth, sdf, z, rgb_m, depth_m, seen, geo, tr=cfg.tr,
+                              centre_band=cfg.centre_band)
+    if noise != FLAT:  # Eq. (8) and (10) weighed, one ray and one sample at a time
+        w = lm_tracker.noise_weights(depth_m, geo, noise)
+        weighed = (w * (depth_m - depth) ** 2)[geo].mean()
+        _, centre, tail = slow_sdf_terms(z, depth_m, sdf, geo, cfg.tr, w.tolist())
+        terms = terms._replace(depth=weighed, sdf_centre=torch.tensor(centre),
+                               sdf_tail=torch.tensor(tail))
+    loss = dfslam.total_loss(terms, cfg.track_weights)
+    assert lin.residuals().square().sum().item() == pytest.approx(loss.item(), rel=1e-5)
+
+    # Term by term: one weight at a time.
+    for k, name in enumerate(dfslam.Losses._fields):
+        only = dfslam.Losses(*[float(j == k) for j in range(5)])
+        just_k = dataclasses.replace(cfg, track_weights=only)
+        one = lm_tracker.linearise(model, just_k, K, uv, T, z, rgb_m, depth_m, noise)
+        alone = one.residuals().square().sum().item()
+        assert alone == pytest.approx(terms[k].item(), rel=1e-5), name
+
+
+def test_linearise_uses_the_rays_it_is_given_not_those_it_finds(tiny_model):
+    """masks fix which rays each term sees: a ray left out has no residual, whatever the pose
+    says, and the counts that scale the rest are the masks' (Levenberg-Marquardt holds the
+    start pose's masks for every trial)."""
+    scene, _, model = tiny_model
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model)
+    found = lm_tracker.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, FLAT)
+    assert found.seen.all()
+    half = torch.arange(200) < 100
+    masks = (half, half & found.geo)
+    given = lm_tracker.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, FLAT, masks)
+    assert torch.equal(given.seen, half)
+    assert (given.per_ray()[~half] == 0).all()
+    assert (given.per_sample[~half] == 0).all()
+    colour_half = found.colour[half] * (200 / 100) ** 0.5  # a mean over half the rays
+    torch.testing.assert_close(given.colour[half], colour_half)
+
+
+def central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h):
+    """The residuals' Jacobian (M, 6) by central differences of T exp(+-h e_k)."""
+    columns = []
+    for k in range(6):
+        e = torch.zeros(6, dtype=T.dtype)
+        e[k] = h
+        ends = []
+        for T_end in (T @ dfslam.se3_exp(e), T @ dfslam.se3_exp(-e)):
+            lin = lm_tracker.linearise(model, cfg, K, uv, T_end, z, rgb_m, depth_m, FLAT)
+            ends.append(lin.residuals())
+        columns.append((ends[0] - ends[1]) / (2 * h))
+    return torch.stack(columns, 1)
+
+
+def test_the_jacobian_is_the_residuals_derivative_along_each_twist_axis(tiny_model):
+    """In float64, against central differences of T exp(+-h e_k): every row, where the colour
+    weights are not detached; where they are (the authors'), the depth and SDF rows, and the
+    colour rows are the derivative through the features alone, as Adam's gradient is."""
+    scene, _, model = tiny_model
+    model = copy.deepcopy(model).double()
+    model.requires_grad_(False)
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, torch.float64,
+                                                  detach_color_weights=False)
+    lin = lm_tracker.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, FLAT)
+    J = lm_tracker.jacobian(lin)
+    slow = central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h=1e-7)
+    assert J.shape == (200 * (4 + z.shape[1]), 6)
+    assert (J - slow).norm() < 1e-4 * slow.norm()
+    close = torch.isclose(J, slow, rtol=1e-5, atol=1e-6 * slow.abs().max().item())
+    assert close.float().mean() > 0.999  # the rest: a sample within h of a lookup cell's face
+
+    cfg = dataclasses.replace(cfg, detach_color_weights=True)
+    lin = lm_tracker.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, FLAT)
+    detached = lm_tracker.jacobian(lin)
+    rows = torch.arange(len(J))
+    colour = (rows < 800) & (rows % 4 != 3)  # per ray: colour's three, then depth's one
+    torch.testing.assert_close(detached[~colour], J[~colour])
+    assert (detached[colour] - J[colour]).norm() > 0.1 * J[colour].norm()
+
+
+@pytest.mark.parametrize("detached", [True, False])
+def test_the_jacobian_passes_once_through_geometry_and_once_a_colour_through_appearance(
+        tiny_model, monkeypatch, detached):
+    """Every geometric route from a residual to the twist runs through the samples' SDF, so one
+    backward pass through the geometry grids serves the depth and SDF rows (and colour's way
+    through the weights, when they are not detached); colour's three rows take a pass each
+    through the appearance grids, and none through the other field."""
+    scene, _, model = tiny_model
+    cfg, K, uv, T, z, rgb_m, depth_m = lm_problem(tiny_model, detach_color_weights=detached)
+    passes = {"geo": 0, "app": 0}
+    for name in passes:
+        field = getattr(model, name)
+
+        def counted(x, forward=field.forward, name=name):
+            features = forward(x)
+            features.register_hook(lambda grad: passes.__setitem__(name, passes[name] + 1))
+            return features
+        monkeypatch.setattr(field, "forward", counted)
+    lin = lm_tracker.linearise(model, cfg, K, uv, T, z, rgb_m, depth_m, FLAT)
+    assert passes == {"geo": 0, "app": 0}
+    lm_tracker.jacobian(lin)
+    assert passes == {"geo": 1, "app": 3}
+
+
+@pytest.fixture(scope="module")
+def frame0_map(tiny_model):
+    """tiny_model's map fitted 100 iterations more to frame 0 at its true pose (a few seconds):
+    a field whose loss has its minimum within a millimetre of that pose."""
+    scene, cfg, model = tiny_model
+    model = copy.deepcopy(model)
+    colour, depth, T0 = tiny_frame(scene, 0)
+    kf = dfslam.make_keyframe(colour, depth, T0, scene.depth_scale)
+    gen = torch.Generator().manual_seed(0)
+    dfslam.map_window(model, cfg, scene.K, [kf], gen, iters=100, n_fixed=1)
+    return scene, cfg, model
+
+
+def displaced_start(gt):
+    """frame 0's true pose moved 1.5 cm and 1.2 degrees: where the LM tests start."""
+    xi = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01])
+    return gt @ dfslam.se3_exp(xi)
+
+
+def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map, spy):
+    """On a map fitted to frame 0 at its true pose: from 1.5 cm and 1.4 degrees off, within
+    1 mm and 0.1 degrees in 5 steps, where Adam's 12 (the tiny scene's) stay 10 x further;
+    the same pixels and samples every step, and the loss returned is Eq. (11) at the pose."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = displaced_start(gt)
+    lm = lm_tracker.LMConfig(lm_iters=5)
+    calls = spy("linearise", module=lm_tracker)
+    T, loss, steps = lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, start,
+                                         torch.Generator(), lm.lm_iters)
+    calls = list(calls)  # the tracker's calls, not this test's below
+    truth = gt.double().numpy()
+    trans_cm, rot_deg = figures.pose_error(T.double().numpy(), truth)
+    assert trans_cm < 0.1
+    assert rot_deg < 0.1
+    assert is_rotation(T[:3, :3])
+
+    assert 2 <= len(calls) <= 6  # the start, then one a step
+    assert steps == len(calls) - 1  # the steps it says it took
+    first = calls[0]
+    fixed = [first[name] for name in ("uv", "T", "z_vals", "rgb_m", "depth_m", "noise")]
+    at_start = lm_tracker.linearise(model, cfg, scene.K, *fixed)
+    masks = (at_start.seen, at_start.geo)  # the rays the start pose saw
+    fixed[1] = T  # the pose returned
+    again = lm_tracker.linearise(model, cfg, scene.K, *fixed, masks)
+    assert again.residuals().square().sum().item() == pytest.approx(loss, rel=1e-4)
+    for c in calls[1:]:  # the same pixels, samples and rays every step
+        assert torch.equal(c["uv"], first["uv"])
+        assert torch.equal(c["z_vals"], first["z_vals"])
+        assert all(torch.equal(a, b) for a, b in zip(c["masks"], masks))
+
+    adam = dataclasses.replace(cfg, track_iters=12)
+    T_adam, _, _ = dfslam.track(model, adam, scene.K, colour, depth, start, torch.Generator())
+    adam_cm, _ = figures.pose_error(T_adam.double().numpy(), truth)
+    assert adam_cm > 10 * trans_cm
+
+
+def test_levenberg_marquardt_refuses_a_step_that_raises_the_loss_and_stops_when_still(
+        tiny_model, spy):
+    """With no damping left to shrink a bad step, every refused one keeps the pose (and counts
+    as a step); a step under lm_tol ends the frame."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = displaced_start(gt)
+    turn = torch.tensor([0.0, 0, 0, 0.3, 0, 0])  # 17 degrees
+    spy("lm_step", lambda J, r, damping: turn, module=lm_tracker)
+    lm = lm_tracker.LMConfig(lm_iters=3)
+    T, loss, steps = lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, start,
+                                         torch.Generator(), 3)
+    torch.testing.assert_close(T, start)
+    assert steps == 3
+
+    tiny_steps = spy("lm_step", lambda J, r, damping: torch.full((6,), 1e-6), module=lm_tracker)
+    lm = lm_tracker.LMConfig(lm_iters=10, lm_tol=1e-5)
+    _, _, steps = lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, start,
+                                      torch.Generator(), 10)
+    assert len(tiny_steps) == steps == 1
+
+
+def test_lm_step_solves_marquardts_damped_normal_equations():
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(50, 6, generator=g, dtype=torch.float64)
+    r = torch.randn(50, generator=g, dtype=torch.float64)
+    gauss_newton = torch.linalg.lstsq(J, -r[:, None]).solution[:, 0]
+    torch.testing.assert_close(lm_tracker.lm_step(J, r, 0.0), gauss_newton)
+    H = J.T @ J
+    step = lm_tracker.lm_step(J, r, 2.0)
+    torch.testing.assert_close((H + 2.0 * torch.diag(H.diagonal())) @ step, -J.T @ r)
+
+
+def test_levenberg_marquardts_damping_starts_at_lm_damping_and_moves_tenfold(frame0_map, spy):
+    """lm_damping first; then a tenth of it after a kept step, ten times it after a refused
+    one (lm_tol 0: every step is taken, near the minimum some are refused)."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    lm = lm_tracker.LMConfig(lm_tol=0.0)
+    solves = spy("lm_step", module=lm_tracker)
+    steps = lm_tracker.lm_steps(model, cfg, lm, scene.K, colour, depth, displaced_start(gt),
+                                torch.Generator(), 10)
+    poses = [T.clone() for T, _ in steps]
+    dampings = [c["damping"] for c in solves]
+    assert dampings[0] == lm.lm_damping
+    kept = [not torch.equal(a, b) for a, b in zip(poses, poses[1:])]
+    assert any(kept)
+    assert not all(kept)
+    for k in range(len(dampings) - 1):
+        factor = 0.1 if kept[k] else 10.0
+        assert dampings[k + 1] == pytest.approx(dampings[k] * factor, rel=1e-12), k
+
+
+def test_levenberg_marquardt_draws_pixels_clear_of_the_border_too(tiny_model, spy):
+    """track_edge holds for our tracker as for Adam; a frame without depth keeps its guess."""
+    scene, cfg, model = tiny_model
+    colour, depth, T = tiny_frame(scene, 2)
+    g = torch.Generator().manual_seed(0)
+    calls = spy("linearise", module=lm_tracker)
+    edge = dataclasses.replace(cfg, track_edge=12)
+    lm = lm_tracker.LMConfig()
+    lm_tracker.track_lm(model, edge, lm, scene.K, colour, depth, T, g, 3)
+    assert_clear_of_the_border(calls, scene, 12)
+    calls.clear()
+    blank = torch.zeros_like(depth)
+    assert lm_tracker.track_lm(model, edge, lm, scene.K, colour, blank, T, g, 3) == (T, None, 0)
+    assert not calls
+
+
+@pytest.mark.parametrize("tracker", ["lm", "adam"])
+def test_pixel_candidates_are_sized_by_the_valid_share_clear_of_the_border(tiny_model, spy,
+                                                                           tracker):
+    """The share of valid depth that sample_pixels sizes its candidates by is the share inside
+    the tracked region, not over the whole image, border included (both trackers)."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 3)
+    H, W = depth.shape
+    e = cfg.track_edge // cfg.downscale
+    depth = depth.clone()
+    depth[e:H // 2] = 0  # the inner region's upper half has no depth, the border keeps it
+    inner = (depth[e:H - e, e:W - e] > 0).float().mean().item()
+    whole = (depth > 0).float().mean().item()
+    assert abs(inner - whole) > 0.05
+    calls = spy("sample_pixels")
+    track = lm_tracker.make_tracker(lm_tracker.LMConfig(tracker=tracker, lm_iters=1))
+    one = dataclasses.replace(cfg, track_iters=1)
+    track(model, one, scene.K, colour, depth, gt, torch.Generator(), 4)
+    assert calls[0]["valid_frac"] == pytest.approx(inner)
+
+
+def test_lm_step_refuses_what_it_cannot_solve_and_leaves_a_dead_component_still():
+    """No residual moves with the twist (no ray seen): None, not an exception, at any damping.
+    A column of zeros (a component nothing depends on): no step along it, the rest solved."""
+    r = torch.ones(50, dtype=torch.float64)
+    for damping in (0.0, 1e-3, 10.0):
+        assert lm_tracker.lm_step(torch.zeros(50, 6, dtype=torch.float64), r, damping) is None
+
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(50, 6, generator=g, dtype=torch.float64)
+    r = torch.randn(50, generator=g, dtype=torch.float64)
+    J[:, 2] = 0
+    step = lm_tracker.lm_step(J, r, 1e-3)
+    assert step[2] == 0
+    live = [0, 1, 3, 4, 5]
+    H = J[:, live].T @ J[:, live]
+    expected = torch.linalg.solve(H + 1e-3 * torch.diag(H.diagonal()), -J[:, live].T @ r)
+    torch.testing.assert_close(step[live], expected)
+
+
+def test_a_step_past_the_trust_region_is_shortened_as_a_whole():
+    short = torch.tensor([0.01, 0.0, 0.0, 0.0, 0.02, 0.0])
+    assert torch.equal(lm_tracker.shortened(short, 0.05, 0.0873), short)  # inside: as it is
+    long = torch.tensor([0.3, 0.0, -0.4, 0.0, 0.02, 0.0])  # 50 cm, 1.1 degrees
+    step = lm_tracker.shortened(long, 0.05, 0.0873)
+    assert step[:3].norm().item() == pytest.approx(0.05)
+    torch.testing.assert_close(step / step.norm(), long / long.norm())  # the same direction
+    turn = torch.tensor([0.0, 0.01, 0.0, 0.0, 0.0, 0.5])  # 29 degrees
+    assert lm_tracker.shortened(turn, 0.05, 0.0873)[3:].norm().item() == pytest.approx(0.0873)
+
+
+def test_a_trials_rays_in_bound_count_only_the_start_pose_seen_ones(frame0_map, spy):
+    """The start sees half its rays; a trial that loses all of them from the bound but brings
+    in the other half is refused, though as many rays are in bound as before (and the step
+    lowers the loss: without the trial's loss of rays, the same step is kept)."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = displaced_start(gt)
+    lm = lm_tracker.LMConfig(lm_iters=1)
+    real = inspect.unwrap(lm_tracker.linearise)
+    swap = {"on": True}
+
+    def half_seen(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, noise, masks=None):
+        first = torch.arange(len(uv)) < len(uv) // 2
+        if masks is None:  # the start: only the first half is seen
+            found = real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, noise)
+            masks = (found.seen & first, found.geo & first)
+            return real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, noise, masks)
+        lin = real(model, cfg, K, uv, T, z_vals, rgb_m, depth_m, noise, masks)
+        if swap["on"]:  # the trial: the seen half leaves the bound, the other comes in
+            lin = lin._replace(inside=~first)
+        return lin
+
+    spy("linearise", half_seen, module=lm_tracker)
+    T, _, _ = lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, start,
+                                  torch.Generator(), 1)
+    torch.testing.assert_close(T, start)  # refused
+    swap["on"] = False
+    T, _, _ = lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, start,
+                                  torch.Generator(), 1)
+    assert not torch.equal(T, start)  # the same step, its rays in bound: kept
+
+
+def test_after_a_kept_step_the_next_is_solved_on_the_jacobian_at_the_new_pose(frame0_map,
+                                                                              spy):
+    """The Jacobian is made at the start, and again only after a kept step, from that step's
+    own linearisation; a refused step's next solve reuses the one it had."""
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    lm = lm_tracker.LMConfig(lm_tol=0.0)
+    real = inspect.unwrap(lm_tracker.linearise)
+    made = []
+
+    def recording(*args, **kwargs):
+        made.append(real(*args, **kwargs))
+        return made[-1]
+    spy("linearise", recording, module=lm_tracker)
+    used = spy("jacobian", module=lm_tracker)
+    steps = lm_tracker.lm_steps(model, cfg, lm, scene.K, colour, depth, displaced_start(gt),
+                                torch.Generator(), 5)
+    poses = [T.clone() for T, _ in steps]
+    kept = [not torch.equal(a, b) for a, b in zip(poses, poses[1:])]  # step 1, 2, ...
+    assert kept[0]
+    expected = [made[0]]
+    for k in range(len(kept) - 1):  # a next step follows step k + 1
+        if kept[k]:
+            expected.append(made[k + 1])
+    given = [c["lin"] for c in used]
+    assert len(given) == len(expected)
+    assert all(a is b for a, b in zip(given, expected))  # the very linearisations
+
+
+def test_a_step_without_a_solution_raises_the_damping_and_a_later_step_still_solves(
+        frame0_map, spy):
+    scene, cfg, model = frame0_map
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = displaced_start(gt)
+    lm = lm_tracker.LMConfig(lm_tol=0.0)
+    real = inspect.unwrap(lm_tracker.lm_step)
+    answers = iter([None])
+
+    def first_unsolved(J, r, damping):
+        return next(answers, real(J, r, damping))
+    solves = spy("lm_step", first_unsolved, module=lm_tracker)
+    steps = lm_tracker.lm_steps(model, cfg, lm, scene.K, colour, depth, start,
+                                torch.Generator(), 3)
+    poses = [T.clone() for T, _ in steps]
+    assert len(poses) == 4  # the start and three steps: the frame went on
+    torch.testing.assert_close(poses[1], start)  # the unsolved step moved nothing
+    dampings = [c["damping"] for c in solves]
+    assert dampings[1] == pytest.approx(10 * dampings[0], rel=1e-12)
+    assert not torch.equal(poses[2], start)  # the next one solved, and was kept
+
+
+def test_levenberg_marquardt_keeps_no_step_that_looks_away_from_the_map(tiny_model, spy):
+    """A step kept must leave lm_keep_seen of the start's seen rays inside the bound: asking
+    for more than all of them refuses every step, and a step past the trust region is taken
+    shortened to it."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 0)
+    start = displaced_start(gt)
+    lm = lm_tracker.LMConfig(lm_iters=3)
+
+    def track(lm, iters=3):
+        return lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, start,
+                                   torch.Generator(), iters)[0]
+    assert not torch.equal(track(lm), start)
+    torch.testing.assert_close(track(dataclasses.replace(lm, lm_keep_seen=1.01)), start)
+
+    leap = torch.tensor([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])  # 2 m forward
+    spy("lm_step", lambda J, r, damping: leap, module=lm_tracker)
+    trials = spy("linearise", module=lm_tracker)
+    track(lm, iters=1)
+    moved_by = (trials[1]["T"][:3, 3] - start[:3, 3]).norm().item()  # the trial pose's move
+    assert moved_by == pytest.approx(lm.lm_max_trans, rel=1e-3)
+
+
+def test_levenberg_marquardt_keeps_the_guess_without_a_loss_where_nothing_is_seen(tiny_model):
+    """A frame 10 m aside sees nothing inside the bound: the guess, no loss, no step."""
+    scene, cfg, model = tiny_model
+    colour, depth, gt = tiny_frame(scene, 2)
+    away = gt.clone()
+    away[:3, 3] += torch.tensor([10.0, 0.0, 0.0])
+    lm = lm_tracker.LMConfig()
+    tracked = lm_tracker.track_lm(model, cfg, lm, scene.K, colour, depth, away,
+                                  torch.Generator(), 3)
+    assert tracked == (away, None, 0)
+
+
+def test_depth_noise_weighs_levenberg_marquardts_rays_and_none_of_adams(tiny_model, spy):
+    """lm's depth_noise reaches each weighting of LM's residuals; the Adam make_tracker runs
+    is dfslam.track on the paper's loss, which weighs no ray."""
+    scene, cfg, model = tiny_model
+    calls = spy("noise_weights", module=lm_tracker)
+    colour, depth, T = tiny_frame(scene, 2)
+    g = torch.Generator().manual_seed(0)
+    lm = lm_tracker.LMConfig(depth_noise=KINECT, lm_iters=1)
+    lm_tracker.make_tracker(lm)(model, cfg, scene.K, colour, depth, T, g, 4)
+    assert calls
+    assert all(c["noise"] == KINECT for c in calls)
+
+    calls.clear()
+    losses = spy("frame_loss")
+    adam = dataclasses.replace(lm, tracker="adam")
+    one = dataclasses.replace(cfg, track_iters=1)
+    lm_tracker.make_tracker(adam)(model, one, scene.K, colour, depth, T, g, 4)
+    assert not calls
+    assert len(losses) == 1  # the paper's loss, once an iteration
+
+
+def test_frames_without_a_tracked_velocity_prior_can_be_tracked_longer(spy):
+    """Frames 1..warmup_frames take warmup_factor x the iterations: Adam's track_iters (its
+    frames through dfslam.track) or lm_iters; warmup_frames 0 (the default) is the paper's
+    fixed count."""
+    expected = {
+        3: [50, 50, 50, 10, 10, 10],
+        1: [50, 10, 10, 10, 10, 10],
+        0: [10, 10, 10, 10, 10, 10],  # the paper
+    }
+    for warmup, expect in expected.items():
+        lm = lm_tracker.LMConfig(tracker="adam", warmup_frames=warmup, warmup_factor=5)
+        tracker = lm_tracker.make_tracker(lm)
+        _, tracked, _ = fake_slam(spy, 7, tracker=tracker, track_iters=10)
+        assert [c["cfg"].track_iters for c in tracked] == expect
+
+    def fake(model, cfg, lm, K, colour, depth, T_init, gen, iters):
+        return T_init, 0.0, iters
+    steps = spy("track_lm", fake, module=lm_tracker)
+    lm = lm_tracker.LMConfig(lm_iters=2, warmup_frames=3, warmup_factor=5)
+    _, tracked, _ = fake_slam(spy, 7, tracker=lm_tracker.make_tracker(lm))
+    assert [c["iters"] for c in steps] == [10, 10, 10, 2, 2, 2]
+    assert not tracked  # no frame through dfslam.track
+
+
+def test_our_settings_come_from_scene_jsons_tools_and_a_flag_overrides_them(tmp_path):
+    tools = {"lm_tracker": {"lm_iters": 4, "depth_noise": list(KINECT)}}
+    scene = dfslam.load_scene(str(copy_tiny(tmp_path / "s", 3, tiny_meta(tools=tools))))
+    ours = lm_tracker.LMConfig(lm_iters=4, depth_noise=KINECT)
+    assert lm_tracker.settings(scene, {}) == ours
+    assert lm_tracker.settings(scene, {"lm_iters": 2}) == dataclasses.replace(ours, lm_iters=2)
+    assert lm_tracker.settings(dfslam.load_scene(TINY), {}) == lm_tracker.LMConfig()
+    wrong = scene._replace(tools={"lm_tracker": {"lm_iter": 4}})
+    with pytest.raises(dfslam.InputError, match=r"settings: unknown key\(s\) \['lm_iter'\]"):
+        lm_tracker.settings(wrong, {})
+
+
+def test_the_lm_command_writes_what_dfslams_writes_and_its_settings_in_config_json(
+        spy, tmp_path, capsys):
+    """data/lm_tracker.py: dfslam.py's loop and outputs, frames 1 and 2 tracked by
+    Levenberg-Marquardt at --lm-iters; config.json the same Config, with our settings under
+    its "tools"."""
+    flags = ["--scene", TINY, "--frames", "3", "--map-iters-first", "5", "--map-iters", "1",
+             "--device", "cpu"]
+    assert dfslam.main([*flags, "--out", str(tmp_path / "paper")]) == 0
+    steps = spy("track_lm", module=lm_tracker)
+    assert lm_tracker.main([*flags, "--out", str(tmp_path / "ours"), "--lm-iters", "2"]) == 0
+    assert [c["iters"] for c in steps] == [2, 2]
+    assert "ATE RMSE" in capsys.readouterr().out
+    assert sorted(os.listdir(tmp_path / "ours")) == sorted(os.listdir(tmp_path / "paper"))
+
+    def written(run, name):
+        return json.load(open(tmp_path / run / name))
+    assert written("ours", "metrics.json").keys() == written("paper", "metrics.json").keys()
+    paper = written("paper", "config.json")
+    ours = written("ours", "config.json")
+    lm = dataclasses.asdict(lm_tracker.LMConfig(lm_iters=2))
+    assert ours.pop("tools") == {"lm_tracker": json.loads(json.dumps(lm))}
+    assert paper.pop("tools") == {}
+    assert ours == paper
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--scene", TINY, "--tracker", "sgd"], "tracker is 'adam' or 'lm', not 'sgd'"),
+    (["--scene", TINY, "--depth-noise", "0", "0.0019", "0.4"], "D - c)^2, a > 0"),
+    (["--scene", TINY, "--depth-noise", "-0.001", "0.0019", "0.4"], "D - c)^2, a > 0"),
+    (["--scene", os.path.join(TINY, "missing")], "no such folder"),
+])
+def test_the_lm_command_exits_2_with_one_line_naming_bad_input(tmp_path, capsys, args,
+                                                                message):
+    """An unknown tracker; a depth-noise floor a <= 0, which makes a weight 1 / sigma^2
+    infinite (or negative); a scene not there: nothing run, nothing passed off as a run."""
+    assert lm_tracker.main([*args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "o" / "config.json").exists()
+
+
+# ---- data/blend.py: a trajectory from the refined keyframes (ours) ---------------------------
+def random_poses(rng, n):
+    """n random rigid motions (n, 4, 4), numpy."""
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.random(n, random_state=rng).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(n, 3))
+    return poses
+
+
+def test_the_blend_holds_the_refined_keyframes_and_carries_the_frames_between():
+    rng = np.random.default_rng(0)
+    tracked = random_poses(rng, 10)
+    refined = dict(zip((2, 6, 8), random_poses(rng, 3)))
+    final = blend.blended_trajectory(tracked, refined)
+    for n in (2, 6, 8):
+        np.testing.assert_array_equal(final[n], refined[n])
+    np.testing.assert_array_equal(final[:2], tracked[:2])  # before any keyframe: as tracked
+    before = np.linalg.inv(tracked[8]) @ tracked[9]
+    after = np.linalg.inv(final[8]) @ final[9]
+    np.testing.assert_allclose(after, before, atol=1e-12)  # after the last: moved with it
+    unmoved = {n: tracked[n] for n in (2, 6, 8)}
+    np.testing.assert_allclose(blend.blended_trajectory(tracked, unmoved), tracked, atol=1e-12)
+
+    # All keyframes moved by one rigid motion: every frame moves by it.
+    motion = random_poses(rng, 1)[0]
+    moved = {n: motion @ tracked[n] for n in (2, 6, 8)}
+    np.testing.assert_allclose(blend.blended_trajectory(tracked, moved)[2:],
+                               motion @ tracked[2:], atol=1e-9)  # from the first keyframe on
+
+    # Keyframe 2 kept, keyframe 6 shifted by d: frames 3, 4, 5 shift by 1/4, 2/4, 3/4 of d.
+    d = np.array([0.4, -0.2, 0.1])
+    shifted = {n: tracked[n].copy() for n in (2, 6, 8)}
+    shifted[6][:3, 3] += d
+    final = blend.blended_trajectory(tracked, shifted)
+    for n in (3, 4, 5):
+        np.testing.assert_allclose(final[n][:3, :3], tracked[n][:3, :3], atol=1e-12)
+        np.testing.assert_allclose(final[n][:3, 3], tracked[n][:3, 3] + (n - 2) / 4 * d,
+                                   atol=1e-12)
+
+
+def test_blending_two_poses_moves_along_the_line_and_turns_along_the_shortest_arc():
+    rng = np.random.default_rng(1)
+    A, B = random_poses(rng, 2)
+    np.testing.assert_allclose(blend.blend_poses(A, B, 0.0), A, atol=1e-12)
+    np.testing.assert_allclose(blend.blend_poses(A, B, 1.0), B, atol=1e-9)
+    C = blend.blend_poses(A, B, 0.3)
+    np.testing.assert_allclose(C[:3, 3], 0.7 * A[:3, 3] + 0.3 * B[:3, 3], atol=1e-12)
+    angle = Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude()
+    to_a = Rotation.from_matrix(A[:3, :3].T @ C[:3, :3]).magnitude()
+    to_b = Rotation.from_matrix(C[:3, :3].T @ B[:3, :3]).magnitude()
+    assert to_a == pytest.approx(0.3 * angle)
+    assert to_b == pytest.approx(0.7 * angle)  # on the arc: the two parts sum to the whole
+    np.testing.assert_allclose(C[3], [0, 0, 0, 1])
+
+
+def test_blend_reads_the_keyframes_refined_poses_from_map_pt_and_writes_traj_blend(spy,
+                                                                                  tmp_path,
+                                                                                  capsys):
+    """map.pt holds the keyframes' poses as the last window left them; blend_run's
+    traj_blend.txt is blended_trajectory of those and the poses as tracked (frame 1 half-way
+    between its keyframes' corrections), its ATE into metrics.json beside the run's."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "frames": 3, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    gt = torch.tensor(scene.poses[:3], dtype=torch.float32)
+    moved = gt[0].clone()
+    moved[:3, 3] += 0.01  # a later window moves keyframe 0 by 1 cm along each axis
+
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
+        yield dfslam.Step(gt[0], None, 0.1, 0.0, 0.0, {0: gt[0]})
+        yield dfslam.Step(gt[1], 0.1, None, 0.0, 0.0)
+        yield dfslam.Step(gt[2], 0.1, 0.1, 0.0, 0.0, {0: moved, 2: gt[2]})
+    spy("slam", loop)
+    run = dfslam.run_and_save(cfg, scene, str(tmp_path))
+    tracked, keyframes = blend.read_keyframes(str(tmp_path))
+    np.testing.assert_allclose(tracked, scene.poses[:3], atol=1e-6)
+    assert sorted(keyframes) == [0, 2]
+    np.testing.assert_allclose(keyframes[0], moved.double().numpy())
+
+    metrics = blend.blend_run(str(tmp_path))
+    written = np.loadtxt(tmp_path / "traj_blend.txt")[:, 1:4]
+    expected = blend.blended_trajectory(tracked, keyframes)[:, :3, 3]
+    np.testing.assert_allclose(written, expected, atol=1e-6)
+    np.testing.assert_allclose(written[1], scene.poses[1, :3, 3] + 0.005, atol=1e-6)
+    blend_ate = dfslam.ate(written, scene.poses[:3, :3, 3])["ate_rmse_cm"]
+    assert metrics["blend_ate_rmse_cm"] == pytest.approx(blend_ate, abs=1e-4)
+    assert metrics == json.load(open(tmp_path / "metrics.json"))
+    assert {**run, **metrics} == metrics  # the run's numbers stay
+    assert blend.main([str(tmp_path)]) == 0
+    assert "cm blended" in capsys.readouterr().out
 
 
 # ---- data/reconstruct.py: mesh, culling, PLY, re-rendered views ------------------------------
@@ -3251,16 +3443,17 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
     depth off by 2 cm; pixels without depth count in neither, in a whole image (the view shown)
     or in a sample of pixels (the others)."""
     scene = dfslam.load_scene(TINY)
-    cfg = dfslam.as_config({**scene.config, "eval_every": 1, "n_pictures": 1, "eval_pixels": 500})
+    cfg = dfslam.as_config(scene.config)
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    ev = reconstruct.EvalConfig(eval_every=1, n_pictures=1, eval_pixels=500, render_chunk=99)
 
-    def off(model, cfg, K, c2w, depth, gen):
+    def off(model, cfg, K, c2w, depth, gen, chunk):
         measured = (depth > 0)[..., None]
         colour = torch.where(measured, 0.5, 1.0).expand(*depth.shape, 3)  # 0.6 off: no depth
         return colour, torch.where(depth > 0, depth + 0.02, 5.0)  # 5 m where nothing measured
 
-    def off_at(model, cfg, K, c2w, depth, v, u, gen):
-        colour, d_hat = off(model, cfg, K, c2w, depth, gen)
+    def off_at(model, cfg, K, c2w, depth, v, u, gen, chunk):
+        colour, d_hat = off(model, cfg, K, c2w, depth, gen, chunk)
         return colour[v, u], d_hat[v, u]
 
     read_frame = dfslam.read_frame
@@ -3269,13 +3462,13 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
         colour, depth = read_frame(scene, i)
         depth[:10] = 0  # no depth: left out
         return torch.full_like(colour, 0.4), depth
-    spy("render_image", off, module=reconstruct)
+    whole = spy("render_image", off, module=reconstruct)
     rendered = spy("render_at", off_at, module=reconstruct)
     spy("read_frame", grey)
     ids = [0, 1]
     est = scene.poses[ids]
     model = torch.nn.Linear(1, 1)  # only its device is read
-    metrics, pictures = reconstruct.rerender_views(model, cfg, scene, ids, est, shown={1})
+    metrics, pictures = reconstruct.rerender_views(model, cfg, ev, scene, ids, est, shown={1})
     assert metrics["psnr_db"] == pytest.approx(20.0, abs=1e-4)
     assert metrics["depth_l1_cm"] == pytest.approx(2.0, abs=1e-4)
     assert list(pictures) == [1]  # the images of the view shown: input, rendering
@@ -3283,12 +3476,13 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
     assert np.allclose(colour, 0.4)
     assert np.allclose(rgb[10:], 0.5)
     assert [len(c["u"]) for c in rendered] == [500]  # view 0, not shown: 500 pixels
+    assert [c["chunk"] for c in rendered + whole] == [99, 99]  # render_chunk rays a batch
 
     # Every eval_every-th view from the first on, each at its own estimated pose.
     rendered.clear()
     ids = [0, 2, 4, 6, 8]
-    every_2nd = dataclasses.replace(cfg, eval_every=2)
-    reconstruct.rerender_views(model, every_2nd, scene, ids, scene.poses[ids])
+    every_2nd = dataclasses.replace(ev, eval_every=2)
+    reconstruct.rerender_views(model, cfg, every_2nd, scene, ids, scene.poses[ids])
     poses = [c["c2w"].double().numpy() for c in rendered]
     np.testing.assert_allclose(poses, scene.poses[[0, 4, 8]], atol=1e-6)
 
@@ -3313,6 +3507,45 @@ def test_a_view_is_scored_on_eval_pixels_of_its_pixels_with_depth_drawn_without_
         assert len(u) == 400
         assert torch.equal(depth[v, u], torch.ones(400))
         assert torch.equal(gen.get_state(), state)  # nothing drawn: the rendering's samples as before
+
+
+EVAL_DEFAULTS = [
+    ("mesh_voxel", 0.01, "authors"),  # Replica's marching-cubes spacing
+    ("mesh_samples", 200_000, "NICE-SLAM"),
+    ("comp_threshold", 0.05, "NICE-SLAM"),
+    ("eval_pixels", 8192, "ours"),
+]
+
+
+@pytest.mark.parametrize("name,value,source", EVAL_DEFAULTS, ids=[r[0] for r in EVAL_DEFAULTS])
+def test_the_evaluations_defaults_are_the_authors_and_the_fields_protocol(name, value, source):
+    check_default(reconstruct.EvalConfig, name, value, source)
+
+
+def test_map_pt_keeps_the_runs_config_and_keyframes_so_load_map_rebuilds_a_non_default_run(
+        tmp_path):
+    """map.pt: the map, the poses as tracked, the keyframes' frame numbers in order and their
+    refined poses, and the run's own Config, from which load_map rebuilds the same field."""
+    cfg = dataclasses.replace(small_cfg(), geo_hidden=64, basis_dims=(6, 6, 6),
+                              basis_resos=(16, 24, 32), freq_bands=(2.0, 4.0, 8.0),
+                              coeff_reso=8, shared_grids=True)
+    bound = [[-1.0, 1.0], [-0.5, 0.5], [0.0, 2.0]]
+    torch.manual_seed(0)
+    model = dfslam.SceneModel(cfg, bound)
+    rng = np.random.default_rng(0)
+    tracked = random_poses(rng, 3)
+    refined = random_poses(rng, 2)
+    path = str(tmp_path / "map.pt")
+    dfslam.save_map(path, cfg, dfslam.Run({}, model, tracked, {2: refined[1], 0: refined[0]}))
+    loaded, cfg2, poses = reconstruct.load_map(path)
+    assert cfg2 == cfg
+    assert np.array_equal(poses, tracked)
+    x = torch.rand(20, 3) * 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.sdf(x), model.sdf(x))
+    saved = torch.load(path, weights_only=True)
+    assert saved["keyframe_ids"].tolist() == [0, 2]
+    assert np.array_equal(saved["keyframe_poses"].numpy(), refined)
 
 
 # ---- data/figures.py: each equation at work, a view, the trajectory --------------------------
@@ -3391,10 +3624,8 @@ def test_the_ray_figure_is_eq_2_to_4_of_the_samples_training_draws(tiny_model):
 
 
 def displaced_frame_2(tiny_model):
-    """Frame 2 of data/tiny with its true pose, and a start 1.5 cm from it; the Config with the
-    authors' Adam as the tracker."""
+    """Frame 2 of data/tiny with its true pose, and a start 1.5 cm from it; the Config."""
     scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(cfg, tracker="adam")  # the authors' tracker
     colour, depth, gt = tiny_frame(scene, 2)
     start = gt.clone()
     start[:3, 3] += torch.tensor([0.01, -0.01, 0.005])
@@ -3406,12 +3637,13 @@ def test_the_tracking_figure_keeps_the_lowest_loss_iteration_and_its_pose_is_tra
     cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
     starts = {"a guess": start, "the truth": gt}
     trace = figures.tracking_trace(model, cfg, scene.K, (colour, depth), starts, gt.numpy(),
-                                  iters=6, seed=5)
+                                  iters=6, seed=5, steps_of=dfslam.track_steps)
     assert trace.loss.shape == trace.trans_cm.shape == (2, 6)
     assert (trace.kept == trace.loss.argmin(1)).all()
+    six = dataclasses.replace(cfg, track_iters=6)
     for k, T_init in enumerate(starts.values()):
-        T, loss = dfslam.track(model, cfg, scene.K, colour, depth, T_init,
-                               torch.Generator().manual_seed(5), iters=6)
+        T, loss, _ = dfslam.track(model, six, scene.K, colour, depth, T_init,
+                                  torch.Generator().manual_seed(5))
         kept = trace.kept[k]
         assert loss == pytest.approx(trace.loss[k, kept])
         best = dfslam.orthonormalize(torch.tensor(trace.poses[k, kept]).float())
@@ -3605,31 +3837,53 @@ def test_the_tracking_figure_starts_where_the_run_would(tiny_model, spy):
     calls = spy("tracking_trace", lambda *args, **kwargs: "trace", module=figures)
     spy("join_traces", lambda a, b: (a, b), module=figures)
     drawn = spy("draw_tracking", lambda *args: "drawn", module=figures)
-    assert figures.figure_of_tracking(model, cfg, scene, ids, est, 5) == "drawn"
+    lm = lm_tracker.LMConfig(lm_iters=2, warmup_frames=6, warmup_factor=3)  # frame 5: 6 steps
+    assert figures.figure_of_tracking(model, cfg, scene, ids, est, 5, lm) == "drawn"
     previous = torch.tensor(est[4], dtype=torch.float32)
     before = torch.tensor(est[3], dtype=torch.float32)
-    assert [c["cfg"].tracker for c in calls] == ["adam", "lm"]  # both trackers, alike
-    for c in calls:
+    for c in calls:  # both trackers, alike
         guess, last = c["starts"].values()
         torch.testing.assert_close(guess, dfslam.const_velocity(previous, before))
         torch.testing.assert_close(last, previous)
         assert np.array_equal(c["gt"], scene.poses[5])
-    adam, lm = calls
+    adam, ours = calls
+    assert adam["steps_of"] is dfslam.track_steps
     assert adam["iters"] == cfg.track_iters * 3 // 2
-    assert lm["iters"] == cfg.lm_iters + cfg.lm_iters // 2
+    assert ours["iters"] == 6 + 6 // 2
     budgets = list(drawn[0]["budgets"].values())
-    assert budgets == [cfg.track_iters - 1, cfg.lm_iters]  # Adam never evaluates its last step
+    assert budgets == [cfg.track_iters - 1, 6]  # Adam never evaluates its last step
+
+    # Levenberg-Marquardt's steps are lm_tracker's, by the settings given.
+    lm_calls = spy("lm_steps", lambda *args: iter([]), module=lm_tracker)
+    ours["steps_of"](model, cfg, scene.K, None, None, previous, None, 9)
+    assert lm_calls[0]["lm"] is lm
+    assert lm_calls[0]["iters"] == 9
+
+
+def test_there_is_no_tracking_figure_of_a_frame_that_sees_nothing_inside_the_bound(tiny_model):
+    scene, cfg, model = tiny_model
+    away = scene.poses[:3].copy()
+    away[:, 0, 3] += 10.0  # 10 m aside: every surface point outside the bound
+    lm = lm_tracker.LMConfig()
+    assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], away, 2, lm) is None
+    assert figures.figure_of_tracking(model, cfg, scene, [0, 1, 2], scene.poses[:3], 2,
+                                      lm) is not None
 
 
 def test_the_tracking_figure_draws_each_trackers_steps_with_nan_where_lm_stopped(tiny_model):
     scene, _, model = tiny_model
     cfg, colour, depth, gt, start = displaced_frame_2(tiny_model)
-    lm = dataclasses.replace(cfg, tracker="lm", lm_tol=1.0)  # stops after its first step
+    lm = lm_tracker.LMConfig(lm_tol=1.0)  # stops after its first step
+
+    def lm_steps(model, cfg, K, colour, depth, T_init, gen, iters):  # as track_steps is called
+        return lm_tracker.lm_steps(model, cfg, lm, K, colour, depth, T_init, gen, iters)
     frame = (colour, depth)
     a_start = {"Adam, a": start}
     b_start = {"Levenberg-Marquardt, a": start}
-    a = figures.tracking_trace(model, cfg, scene.K, frame, a_start, gt.numpy(), iters=4, seed=5)
-    b = figures.tracking_trace(model, lm, scene.K, frame, b_start, gt.numpy(), iters=4, seed=5)
+    a = figures.tracking_trace(model, cfg, scene.K, frame, a_start, gt.numpy(), iters=4, seed=5,
+                               steps_of=dfslam.track_steps)
+    b = figures.tracking_trace(model, cfg, scene.K, frame, b_start, gt.numpy(), iters=4, seed=5,
+                               steps_of=lm_steps)
     assert b.loss.shape == (1, 2)  # the start and one step
     t = figures.join_traces(a, b)
     assert t.starts == ("Adam, a", "Levenberg-Marquardt, a")
@@ -3906,7 +4160,7 @@ def test_mesh_metrics_against_itself_and_a_shifted_copy():
     assert half["acc_cm"] < 1
     assert half["comp_cm"] > 5  # accurate, half complete
     assert 50 < half["comp_ratio_pct"] < 60  # the other half, bar a 5 cm strip
-    assert dfslam.Config().comp_threshold == 0.05  # the field's protocol: 5 cm
+    assert reconstruct.EvalConfig().comp_threshold == 0.05  # the field's protocol: 5 cm
 
 
 def fake_run(tmp_path, scene_dir, mesh=True):
@@ -3936,7 +4190,7 @@ def test_evaluate_scores_the_ground_truth_mesh_against_itself_and_adds_to_metric
     run = reconstruct.open_scene(str(run_dir))
     gt, why = evaluate.ground_truth(run)
     assert why == ""
-    scores = evaluate.mesh_scores(str(run_dir), run.cfg, gt)
+    scores = evaluate.mesh_scores(str(run_dir), run, gt)
     assert scores["acc_cm"] < 1
     assert scores["comp_cm"] < 1  # the protocol's sampling floor
     assert scores["comp_ratio_pct"] > 99.9
@@ -3974,8 +4228,9 @@ def test_the_mesh_of_a_map_without_surface_is_bad_input(tmp_path):
     no_verts = np.zeros((0, 3))
     no_faces = np.zeros((0, 3), int)
     reconstruct.write_ply(run_dir / "mesh.ply", no_verts, no_faces)
+    run = reconstruct.open_scene(str(run_dir))
     with pytest.raises(dfslam.InputError, match="no faces"):
-        evaluate.mesh_scores(str(run_dir), dfslam.Config(), None)
+        evaluate.mesh_scores(str(run_dir), run, None)
 
 
 @pytest.mark.parametrize("kind,message", [
@@ -4000,9 +4255,55 @@ def test_evaluate_exits_2_with_one_line_on_bad_input(tmp_path, capsys, kind, mes
     assert message in captured.err and len(captured.err.strip().splitlines()) == 1, captured.err
     assert captured.out == ""  # nothing done, nothing said
     if kind == "no map":
-        for script in (reconstruct, figures):
+        for script in (reconstruct, figures, blend):
             assert script.main([str(run)]) == 2
             assert message in capsys.readouterr().err
+
+
+def test_the_scenes_tools_set_the_evaluation_and_a_flag_overrides_them(tmp_path):
+    """scene.json's "tools" -> "evaluate" (data/tiny's: 2 cm voxels), then the tools' flags,
+    which dfslam.py no longer takes."""
+    scene = copy_tiny(tmp_path / "scene", 3)
+    run_dir = str(fake_run(tmp_path, scene, mesh=False))
+    EvalConfig = reconstruct.EvalConfig
+    assert reconstruct.open_scene(run_dir).ev == EvalConfig(mesh_voxel=0.02)
+    parser = reconstruct.run_parser("the evaluation")
+    args = parser.parse_args([run_dir, "--mesh-voxel", "0.05", "--eval-every", "2"])
+    flags = reconstruct.eval_flags(args)
+    assert flags == {"mesh_voxel": 0.05, "eval_every": 2}
+    overridden = EvalConfig(mesh_voxel=0.05, eval_every=2)
+    assert reconstruct.open_scene(run_dir, flags).ev == overridden
+    (scene / "scene.json").write_text(json.dumps(tiny_meta(tools=None)))
+    assert reconstruct.open_scene(run_dir).ev == EvalConfig()
+    (scene / "scene.json").write_text(json.dumps(tiny_meta(tools={"evaluate": {"voxel": 1}})))
+    with pytest.raises(dfslam.InputError, match=r"settings: unknown key\(s\) \['voxel'\]"):
+        reconstruct.open_scene(run_dir)
+    with pytest.raises(SystemExit):
+        dfslam.build_parser().parse_args(["--scene", TINY, "--mesh-voxel", "0.05"])
+
+
+def test_a_run_written_by_an_older_version_is_bad_input_naming_its_file(tmp_path, capsys):
+    """A config.json or map.pt whose Config still has a key this version dropped (tracker), or
+    a map.pt without the keyframes' poses: one line naming the file, not a traceback."""
+    scene = copy_tiny(tmp_path / "scene", 3)
+    run = fake_run(tmp_path, scene, mesh=False)
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "tracker": "lm"}))
+    assert evaluate.main([str(run)]) == 2
+    err = capsys.readouterr().err
+    assert f"{run}/config.json: unknown key(s) ['tracker']" in err, err
+    assert len(err.strip().splitlines()) == 1
+
+    model = dfslam.SceneModel(small_cfg(), [[-1.0, 1.0]] * 3)
+    dfslam.save_map(str(run / "map.pt"), small_cfg(), dfslam.Run({}, model, np.eye(4)[None], {}))
+    saved = torch.load(run / "map.pt", weights_only=True)
+    saved["config"] = json.dumps({**json.loads(saved["config"]), "tracker": "lm"})
+    del saved["keyframe_ids"]
+    torch.save(saved, run / "map.pt")
+    with pytest.raises(dfslam.InputError, match=r"map.pt: its config: unknown key\(s\)"):
+        reconstruct.load_map(str(run / "map.pt"))
+    with pytest.raises(dfslam.InputError, match="map.pt: holds no keyframe poses"):
+        blend.read_keyframes(str(run))
 
 
 # ---- The quick start, end to end: dfslam.py, then data/evaluate.py ---------------------------
@@ -4023,11 +4324,15 @@ def test_slow_end_to_end_tiny_tracks_under_1cm_and_writes_its_outputs(tiny_run):
     steps = figures.read_steps(os.path.join(out, "steps.txt"))
     mapped = np.flatnonzero(~np.isnan(steps["map_loss"]))
     assert list(mapped) == list(range(0, 40, 4)) + [39]  # every 4th frame and the last
-    tracked = np.loadtxt(os.path.join(out, "traj_tracked.txt"))[:, 1:4]
+    tracked = np.loadtxt(os.path.join(out, "traj_est.txt"))[:, 1:4]
     gap = 100 * np.linalg.norm(tracked - scene.poses[:, :3, 3], axis=1)
     assert np.allclose(steps["dist_cm"], gap, atol=1e-4)  # the printed |t - t_gt|
     as_tracked = dfslam.ate(tracked, scene.poses[:, :3, 3])
-    assert metrics["tracked_ate_rmse_cm"] == pytest.approx(as_tracked["ate_rmse_cm"], abs=1e-5)
+    assert metrics["ate_rmse_cm"] == pytest.approx(as_tracked["ate_rmse_cm"], abs=1e-5)
+    blended = np.loadtxt(os.path.join(out, "traj_blend.txt"))[:, 1:4]  # ours, by evaluate.py
+    assert len(blended) == 40
+    blend_ate = dfslam.ate(blended, scene.poses[:, :3, 3])["ate_rmse_cm"]
+    assert metrics["blend_ate_rmse_cm"] == pytest.approx(blend_ate, abs=1e-5)
     assert metrics["depth_l1_cm"] < 2
     assert metrics["psnr_db"] > 25
 
@@ -4044,11 +4349,13 @@ def test_slow_end_to_end_tiny_reconstruction_and_its_evaluation(tiny_run):
     assert c is not None
     run = reconstruct.open_scene(out)
     gt, _ = evaluate.ground_truth(run)
-    again = evaluate.mesh_scores(out, run.cfg, gt)
+    again = evaluate.mesh_scores(out, run, gt)
     assert again == {k: metrics[k] for k in ("acc_cm", "comp_cm", "comp_ratio_pct")}
 
-    model, cfg, poses = dfslam.load_map(os.path.join(out, "map.pt"))
-    assert cfg == dfslam.as_config(json.load(open(os.path.join(out, "config.json"))))
+    model, cfg, poses = reconstruct.load_map(os.path.join(out, "map.pt"))
+    config = json.load(open(os.path.join(out, "config.json")))
+    assert config.pop("tools") == {}  # the paper's method: none of ours
+    assert cfg == dfslam.as_config(config)
     assert poses.shape == (40, 4, 4)
     est = np.loadtxt(os.path.join(out, "traj_est.txt"))[:, 1:4]
     assert np.allclose(poses[:, :3, 3], est, atol=1e-6)
@@ -4059,14 +4366,14 @@ def test_slow_end_to_end_tiny_reconstruction_and_its_evaluation(tiny_run):
 
 def test_slow_tracking_recovers_a_perturbed_pose(tiny_run):
     scene, _, out = tiny_run
-    model, cfg, _ = dfslam.load_map(os.path.join(out, "map.pt"))
+    model, cfg, _ = reconstruct.load_map(os.path.join(out, "map.pt"))
     colour, depth, gt = tiny_frame(scene, 20)
     xi = torch.tensor([0.015, -0.01, 0.01, 0.02, -0.025, 0.015])  # 2.06 cm, 2.07 degrees
     start = gt @ dfslam.se3_exp(xi)
     assert (start - gt)[:3, 3].norm() >= 0.02
     cfg = dataclasses.replace(cfg, track_iters=120)
     g = torch.Generator().manual_seed(0)
-    T, loss = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
+    T, loss, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
     assert isinstance(loss, float)
     assert (T - gt)[:3, 3].norm() < 3e-3
     cos = ((T[:3, :3].T @ gt[:3, :3]).trace().item() - 1) / 2
@@ -4203,8 +4510,8 @@ def test_tum_freiburg_camera_by_name_and_undistortion_by_the_lens_model(tmp_path
     assert meta["config"]["track_weights"] == {"sdf_centre": 6000.0}  # the authors' fr1 weight
     assert meta["config"]["track_iters"] == 15
     assert meta["config"]["map_iters"] == 30  # paper
-    assert meta["config"]["depth_noise"] == [0.0012, 0.0019, 0.4]  # Nguyen et al.'s Kinect
-    assert dfslam.as_config(meta["config"]).depth_noise == (0.0012, 0.0019, 0.4)
+    assert meta["tools"] == {"evaluate": {"mesh_voxel": 0.01}}  # the authors' fr1 meshes
+    assert "depth_noise" not in meta["config"]  # ours, not the paper's: data/lm_tracker.py
     assert len(list((tmp_path / "out" / "results").glob("frame*.png"))) == 1  # --frames 1
 
     # an image that varies along both axes: undistorted, each pixel holds the value at the point
@@ -4451,6 +4758,7 @@ def test_scannet_integer_names_larger_colour_and_an_unknown_pose(tmp_path):
     assert (colour - torch.tensor(truth[11][0] / 255.0)).abs().mean() < 0.03
     assert np.allclose(scene.poses[10], truth[10][2], atol=1e-6)
     assert scene.config["track_weights"] == {"sdf_centre": 500.0}  # the authors' scene0181
+    assert scene.tools == {"evaluate": {"mesh_voxel": 0.02}}  # the authors' ScanNet meshes
 
 
 def test_tiny_through_both_converters_gives_back_its_frames_camera_and_poses(tmp_path):
