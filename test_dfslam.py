@@ -1,6 +1,7 @@
 # SPDX-License-Identifier: MIT
 """Tests for dfslam.py and data/: each equation against a slow, obvious computation, the
-properties the paper states, and end-to-end runs on data/tiny. The sections follow dfslam.py's.
+properties the paper states, and end-to-end runs on data/tiny. The sections follow dfslam.py's,
+then the tools' in data/.
 
     python -m pytest -q                  # everything
     python -m pytest -q -k "not slow"    # without the tests that run SLAM (names with 'slow')
@@ -2548,8 +2549,7 @@ def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model, mon
 def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
     """Same seed: the lookup is bit-identical on any thread count (its split is fixed, a test
     above); the decoders' BLAS reductions are not, by 1 ulp, and 9 frames of optimisation
-    amplify that ulp to a fraction of a millimetre (Adam, the scene's settings: up to
-    0.16 mm measured), not 0."""
+    amplify that ulp (Adam, the scene's settings: 1.8 micrometres, measured), not to 0."""
     before = torch.get_num_threads()
     traj = {}
     try:
@@ -3156,6 +3156,22 @@ def test_the_lm_command_writes_what_dfslams_writes_and_its_settings_in_config_js
     assert ours.pop("tools") == {"lm_tracker": json.loads(json.dumps(lm))}
     assert paper.pop("tools") == {}
     assert ours == paper
+
+
+def help_of(main, capsys):
+    """What a tool's --help prints (it exits 0)."""
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_the_lm_commands_help_lists_every_flag_of_dfslams_and_ours(capsys):
+    text = help_of(lm_tracker.main, capsys)
+    for cls in (dfslam.Config, lm_tracker.LMConfig):
+        for f in dataclasses.fields(cls):
+            assert "--" + f.name.replace("_", "-") in text, f.name
+    assert "ours: tracking (data/lm_tracker.py)" in text  # LMConfig's section, its group
 
 
 @pytest.mark.parametrize("args,message", [
@@ -4280,6 +4296,13 @@ def test_the_scenes_tools_set_the_evaluation_and_a_flag_overrides_them(tmp_path)
         reconstruct.open_scene(run_dir)
     with pytest.raises(SystemExit):
         dfslam.build_parser().parse_args(["--scene", TINY, "--mesh-voxel", "0.05"])
+
+
+def test_each_tool_of_a_runs_folder_takes_a_flag_for_each_evaluation_setting(capsys):
+    for tool in (evaluate, reconstruct, figures):
+        text = help_of(tool.main, capsys)
+        for f in dataclasses.fields(reconstruct.EvalConfig):
+            assert "--" + f.name.replace("_", "-") in text, (tool.__name__, f.name)
 
 
 def test_a_run_written_by_an_older_version_is_bad_input_naming_its_file(tmp_path, capsys):
