@@ -1269,7 +1269,7 @@ class Scene(NamedTuple):
     crop: int = 0
     downscale: int = 1
     path: str = ""  # the scene's folder
-    tools: dict = None  # the tools' settings in data/, from scene.json: {tool: {name: value}}
+    tools: dict = None  # scene.json's settings of the tools in data/, {tool: {name: value}}
 
 
 # %%
@@ -1861,7 +1861,7 @@ def write_json(path, value):
 # %%
 def open_run(args):
     """The parsed flags (a dict: scene, out, Config fields) -> the run's Config, its prepared
-    Scene and its output folder, made."""
+    Scene and its output folder (run_and_save makes it)."""
     scene_dir = args.pop("scene")
     out = args.pop("out", None)
 
@@ -1870,13 +1870,13 @@ def open_run(args):
     scene = prepare_scene(scene, cfg)
 
     out = out or os.path.join("out", scene.name)
-    os.makedirs(out, exist_ok=True)
     return cfg, scene, out
 
 
 def run_and_save(cfg, scene, out, tracker=track, tools=None):
     """config.json (cfg, and the settings of the tools that run, {name: dict}), then run, then
     metrics.json and map.pt -> the metrics."""
+    os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "tools": tools or {}})
 
     result = run(cfg, scene, out, tracker=tracker)

@@ -415,9 +415,10 @@ def make_tracker(lm):
 # %%
 def settings(scene, flags):
     """The LMConfig of a run: scene.json's "tools" -> "lm_tracker", then the flags (a dict)."""
-    values = {**scene.tools.get("lm_tracker", {}), **flags}
-    lm = dfslam.as_settings(LMConfig, values, f"{scene.name}: lm_tracker's settings")
-    return check(lm, f"{scene.name}: lm_tracker's settings")
+    values = {**(scene.tools or {}).get("lm_tracker", {}), **flags}
+    source = f"{scene.path}/scene.json's tools and the flags: lm_tracker's settings"
+    lm = dfslam.as_settings(LMConfig, values, source)
+    return check(lm, source)
 
 
 def main(argv=None):

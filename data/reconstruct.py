@@ -95,7 +95,7 @@ def open_scene(run_dir, flags=None):
     scene = dfslam.load_scene(metrics["scene"])
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
 
-    values = {**scene.tools.get("evaluate", {}), **(flags or {})}
+    values = {**(scene.tools or {}).get("evaluate", {}), **(flags or {})}
     ev = dfslam.as_settings(EvalConfig, values, f"{scene.name}: the evaluation's settings")
     return RunScene(metrics, cfg, scene, dfslam.frame_ids(cfg, scene), ev, tools)
 
