@@ -783,9 +783,7 @@ def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier):
 
 def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier):
     """Eq. (11) and its terms for pixels uv (R, 2) seen from c2w (R, 4, 4), measured rgb_m
-    (R, 3), depth_m (R,). Rays without depth, or whose measured surface point lies outside the
-    map's bound, are skipped (as the authors); rays whose depth error exceeds `outlier` x the
-    median skip the depth and SDF terms."""
+    (R, 3), depth_m (R,), on the rays rays_seen keeps (its `outlier`)."""
     rays_o, rays_d = pixel_rays(uv.float(), K, c2w)
     rgb, depth, sdf, z_vals = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
     seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(), outlier)
