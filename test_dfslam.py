@@ -1578,16 +1578,23 @@ def test_each_mapping_reports_every_keyframes_pose_as_the_windows_left_it(tiny_m
     assert (last[4] - steps[4].pose).abs().max() > 1e-6  # refined since it was tracked
 
 
-def test_the_run_writes_each_frame_as_tracked_and_returns_the_keyframes_as_refined(spy,
-                                                                                  tmp_path):
-    """traj_est.txt is the trajectory as tracked, a line a frame as it comes; the keyframes'
-    poses as the last window left them go to Run.keyframes, not to the trajectory."""
+def three_tiny_frames():
+    """data/tiny's first 3 frames: the scene, its Config, the true poses (3, 4, 4) and frame
+    0's pose as a later window might leave it, 1 cm along each axis."""
     scene = dfslam.load_scene(TINY)
     cfg = dfslam.as_config({**scene.config, "frames": 3, "device": "cpu"})
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
     gt = torch.tensor(scene.poses[:3], dtype=torch.float32)
     moved = gt[0].clone()
-    moved[:3, 3] += 0.01  # a later window moves keyframe 0 by 1 cm along each axis
+    moved[:3, 3] += 0.01
+    return scene, cfg, gt, moved
+
+
+def test_the_run_writes_each_frame_as_tracked_and_returns_the_keyframes_as_refined(spy,
+                                                                                  tmp_path):
+    """traj_est.txt is the trajectory as tracked, a line a frame as it comes; the keyframes'
+    poses as the last window left them go to Run.keyframes, not to the trajectory."""
+    scene, cfg, gt, moved = three_tiny_frames()
 
     def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
         yield dfslam.Step(gt[0], None, 0.1, 0.0, 0.0, {0: gt[0]})
@@ -3251,12 +3258,7 @@ def test_blend_reads_the_keyframes_refined_poses_from_map_pt_and_writes_traj_ble
     """map.pt holds the keyframes' poses as the last window left them; blend_run's
     traj_blend.txt is blended_trajectory of those and the poses as tracked (frame 1 half-way
     between its keyframes' corrections), its ATE into metrics.json beside the run's."""
-    scene = dfslam.load_scene(TINY)
-    cfg = dfslam.as_config({**scene.config, "frames": 3, "device": "cpu"})
-    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
-    gt = torch.tensor(scene.poses[:3], dtype=torch.float32)
-    moved = gt[0].clone()
-    moved[:3, 3] += 0.01  # a later window moves keyframe 0 by 1 cm along each axis
+    scene, cfg, gt, moved = three_tiny_frames()
 
     def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
         yield dfslam.Step(gt[0], None, 0.1, 0.0, 0.0, {0: gt[0]})
