@@ -205,8 +205,35 @@ def hat(xi):
 
 
 def se3_exp(xi):
-    """Exponential map of se(3): a pose increment applied on the right, T = T0 exp(xi)."""
-    return torch.linalg.matrix_exp(hat(xi))
+    """Exponential map of se(3), (..., 6) -> (..., 4, 4): a pose increment applied on the right,
+    T = T0 exp(xi), in closed form (Rodrigues), so that no step waits for the host:
+    R = I + A Phi + B Phi^2, t = (I + B Phi + C Phi^2) rho, Phi = phi^ and theta = |phi|."""
+    rho = xi[..., :3, None]  # (..., 3, 1)
+    phi_hat = hat(xi)[..., :3, :3]  # (..., 3, 3)
+    theta2 = (xi[..., 3:] ** 2).sum(-1)[..., None, None]  # (..., 1, 1)
+
+    # A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3 with t = theta. Below
+    # t = 0.5, their Taylor series: exact in float32 and smooth at t = 0, where every step
+    # starts. Above, the closed forms, with theta = 1 where they go unused (no 0 / 0 in a
+    # gradient).
+    t2 = theta2
+    small = t2 < 0.25
+    theta = torch.where(small, torch.ones_like(t2), t2).sqrt()
+    a_series = 1 - t2 / 6 + t2 ** 2 / 120 - t2 ** 3 / 5040 + t2 ** 4 / 362880
+    b_series = 1 / 2 - t2 / 24 + t2 ** 2 / 720 - t2 ** 3 / 40320 + t2 ** 4 / 3628800
+    c_series = 1 / 6 - t2 / 120 + t2 ** 2 / 5040 - t2 ** 3 / 362880 + t2 ** 4 / 39916800
+    a = torch.where(small, a_series, torch.sin(theta) / theta)
+    b = torch.where(small, b_series, (1 - torch.cos(theta)) / theta ** 2)
+    c = torch.where(small, c_series, (theta - torch.sin(theta)) / theta ** 3)
+
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
+    phi_hat2 = phi_hat @ phi_hat
+    R = eye + a * phi_hat + b * phi_hat2
+    V = eye + b * phi_hat + c * phi_hat2
+    top = torch.cat([R, V @ rho], -1)  # (..., 3, 4)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1
+    return torch.cat([top, bottom], -2)  # (..., 4, 4)
 
 
 def orthonormalize(T):
@@ -238,8 +265,9 @@ def pixel_rays(uv, K, c2w):
 
 # %% [markdown]
 # Where the $N$ samples lie follows the authors: 32 spread evenly over $[0, 1.2\,D]$ and 8 over
-# $D \pm 1.5\,tr$, around the *measured* depth $D$, each jittered within its interval. The
-# pixels are drawn uniformly among those with depth.
+# $D \pm 1.5\,tr$, around the *measured* depth $D$, each jittered within its interval. Pixels
+# are drawn uniformly, with replacement: tracking's among those with depth, mapping's over the
+# whole image (a ray without depth is sampled otherwise: "Rays without depth", Sec. 3.2).
 
 
 # %%
@@ -283,13 +311,41 @@ def sample_z(depth, *, n_strat, n_surf, far, halfwidth, tr, gen):
     """Depths of samples along each ray (R,) -> (R, S): z_nodes, sorted, each jittered uniformly
     between its neighbours' midpoints (so the order stays)."""
     nodes = z_nodes(depth, n_strat=n_strat, n_surf=n_surf, far=far, halfwidth=halfwidth, tr=tr)
-    z = nodes.sort(-1).values  # (R, S)
+    return jitter(nodes.sort(-1).values, gen)
 
+
+def jitter(z, gen):
+    """Sorted depths z (R, S), each redrawn uniformly between its neighbours' midpoints (the
+    first and last within their half-intervals), so the order stays -> (R, S)."""
     mids = 0.5 * (z[:, 1:] + z[:, :-1])  # (R, S - 1)
     lo = torch.cat([z[:, :1], mids], -1)  # (R, S)
     hi = torch.cat([mids, z[:, -1:]], -1)  # (R, S)
-    jitter = torch.rand(z.shape, generator=gen, device=z.device)
-    return lo + (hi - lo) * jitter
+    u = torch.rand(z.shape, generator=gen, device=z.device)
+    return lo + (hi - lo) * u
+
+
+def ray_exit(rays_o, rays_d, bound):
+    """Depth (R,) at which each ray (R, 3) from inside the bound (3, 2) leaves it: the nearest
+    of the faces ahead of it, one an axis."""
+    t = (bound[None] - rays_o[..., None]) / rays_d[..., None]  # (R, 3, 2), +-inf where d = 0
+    return t.max(-1).values.min(-1).values
+
+
+def sample_pdf(bins, weights, n, gen):
+    """n depths (R, n) drawn from the piecewise-constant density of weights (R, M) over the
+    bins' edges (R, M + 1), by inverting its CDF (NeRF's hierarchical sampling)."""
+    pdf = weights / weights.sum(-1, keepdim=True).clamp(min=1e-10)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), pdf.cumsum(-1)], -1)  # (R, M + 1)
+    u = torch.rand(len(bins), n, generator=gen, device=bins.device)  # (R, n)
+
+    above = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[-1] - 1)  # (R, n)
+    below = above - 1
+    c0 = cdf.gather(1, below)
+    c1 = cdf.gather(1, above)
+    z0 = bins.gather(1, below)
+    z1 = bins.gather(1, above)
+    step = torch.where(c1 - c0 < 1e-5, torch.ones_like(c0), c1 - c0)
+    return z0 + (u - c0) / step * (z1 - z0)
 
 
 # %% [markdown]
@@ -624,9 +680,41 @@ def composite(color_decoder, sdf, f_a, z_vals, *, beta, detach_color_weights,
     return rgb, depth
 
 
-def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
+# %% [markdown]
+# ### Rays without depth
+#
+# Eq. (7) is a mean over all the rays $R$; only Eq. (8)-(10) need a measured depth. So mapping
+# draws its pixels over the whole image, with depth or without, as the authors' mapper does, and
+# samples a ray without depth as they do: `n_strat` depths evenly from the camera to where the
+# ray leaves the bound, jittered, then `n_surf` more drawn by the weights of Eq. (3) that the
+# map gives those (NeRF's hierarchical sampling), so that they gather where the map already holds
+# a surface. Such a ray reaches the colour term alone. Tracking draws its pixels among those with
+# depth, as the authors' tracker does. Two slips of the authors' sampler are not copied: it reads
+# those points' TSDF at coordinates normalised twice, and it inverts a CDF it never normalises.
+
+
+# %%
+def sample_z_without_depth(model, rays_o, rays_d, *, n_strat, n_surf, beta, gen):
+    """Depths of samples (R, S) along rays (R, 3) without a measured depth, as the authors'
+    mapper places them: n_strat evenly from the camera to 1 cm past where the ray leaves the
+    bound, jittered; then n_surf more drawn by the weights, Eq. (3), the map gives those."""
+    far = ray_exit(rays_o, rays_d, model.geo.bound) + 0.01  # (R,)
+    t = torch.linspace(0, 1, n_strat, device=far.device)
+    z = jitter(far[:, None] * t, gen)  # (R, n_strat)
+
+    with torch.no_grad():  # where the map puts the surface guides the samples, not the loss
+        x = rays_o[:, None] + z[..., None] * rays_d[:, None]  # (R, n_strat, 3)
+        weights = sdf_to_weights(model.sdf(x.reshape(-1, 3)).view(z.shape), beta)
+    mids = 0.5 * (z[:, 1:] + z[:, :-1])  # (R, n_strat - 1), the bins' edges
+    z_surf = sample_pdf(mids, weights[:, 1:-1], n_surf, gen)  # (R, n_surf)
+    return torch.cat([z, z_surf], -1).sort(-1).values  # (R, S)
+
+
+def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen, holes=False):
     """Render rays (R, 3), sampling around the measured depth depth_m (R,) -> rgb (R, 3),
-    depth (R,), sdf (R, S), z_vals (R, S)."""
+    depth (R,), sdf (R, S), z_vals (R, S). With `holes` (mapping, whole pictures), a ray without
+    depth is sampled as sample_z_without_depth; without, its samples are meaningless (tracking
+    drops such rays)."""
     z_vals = sample_z(
         depth_m,
         n_strat=cfg.n_strat,
@@ -636,6 +724,18 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen):
         tr=cfg.tr,
         gen=gen,
     )
+
+    no_depth = depth_m <= 0
+    if holes and no_depth.any():  # the host counts them: one wait a call
+        z_vals[no_depth] = sample_z_without_depth(
+            model,
+            rays_o[no_depth],
+            rays_d[no_depth],
+            n_strat=cfg.n_strat,
+            n_surf=cfg.n_surf,
+            beta=cfg.beta,
+            gen=gen,
+        )
 
     rgb, depth, sdf = render_rays(
         model,
@@ -750,10 +850,12 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
 # $$
 #
 # Tracking and mapping use the same loss with their own weights $\lambda$ (`track_weights`,
-# `map_weights`: five each, $\lambda_{sdf}$ split into centre and tail). Rays without depth, or
-# whose measured surface point lies outside the bound, are skipped by every term. While tracking,
-# a ray whose depth error exceeds 10 times the median skips the depth and SDF terms (the authors'
-# rule against occlusions and holes in the map); mapping keeps every ray.
+# `map_weights`: five each, $\lambda_{sdf}$ split into centre and tail). A ray whose measured
+# surface point lies outside the bound is skipped by every term; a ray without depth reaches the
+# colour term alone, and only in mapping (tracking never draws one). While tracking, a ray whose
+# depth error exceeds 10 times the median, taken over the rays with depth inside the bound,
+# skips the depth and SDF terms (the authors' rule against occlusions and holes in the map);
+# mapping keeps every ray.
 
 
 # %%
@@ -767,26 +869,35 @@ def inside_bound(x, bound):
     return ((x >= bound[:, 0]) & (x <= bound[:, 1])).all(-1)
 
 
-def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier):
-    """Which rays (R,) the terms see: `seen`, those with depth whose measured surface point lies
-    inside the bound (3, 2), every term; `geo`, those of them whose depth error against the
-    rendered depth (R,) is at most `outlier` x the median, the depth and SDF terms."""
+def rays_seen(bound, rays_o, rays_d, depth_m, depth, outlier, holes=False):
+    """Which rays (R,) the terms see. `geo`, the depth and SDF terms': rays with depth whose
+    measured surface point lies inside the bound (3, 2) and whose depth error against the
+    rendered depth (R,) is at most `outlier` x the median over those rays. `seen`, the colour
+    term's: the same rays before the outlier rule, and with `holes` (mapping) every ray without
+    depth too, Eq. (7) being a mean over all rays."""
     x = rays_o + depth_m[:, None] * rays_d  # measured surface points (R, 3)
-    seen = (depth_m > 0) & inside_bound(x, bound)  # (R,)
+    has_depth = depth_m > 0
+    inside = has_depth & inside_bound(x, bound)  # (R,)
+    seen = inside | ~has_depth if holes else inside
 
-    # The median over the seen rays, without boolean indexing (that would wait for the host).
+    # The median of the inside rays' errors (the lower middle one, as torch.median), read from a
+    # sorted copy at the index their count gives: no host trip.
     err = (depth_m - depth).abs()
-    median = torch.where(seen, err, torch.nan).nanmedian()
-    geo = seen & ~(err > outlier * median)  # ~(>): outlier = inf keeps every seen ray
+    ranked = torch.where(inside, err, torch.inf).sort().values  # (R,), the outside ones last
+    middle = ((inside.sum() - 1) // 2).clamp(min=0)
+    median = ranked.gather(0, middle[None])[0]
+    geo = inside & ~(err > outlier * median)  # ~(>): outlier = inf keeps every inside ray
     return seen, geo
 
 
-def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier):
+def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier, holes=False):
     """Eq. (11) and its terms for pixels uv (R, 2) seen from c2w (R, 4, 4), measured rgb_m
-    (R, 3), depth_m (R,), on the rays rays_seen keeps (its `outlier`)."""
+    (R, 3), depth_m (R,), on the rays rays_seen keeps (its `outlier`; `holes`: rays without
+    depth reach the colour term, mapping's)."""
     rays_o, rays_d = pixel_rays(uv.float(), K, c2w)
-    rgb, depth, sdf, z_vals = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen)
-    seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(), outlier)
+    rgb, depth, sdf, z_vals = render_pixels(model, cfg, rays_o, rays_d, depth_m, gen, holes)
+    seen, geo = rays_seen(model.geo.bound, rays_o, rays_d, depth_m, depth.detach(), outlier,
+                          holes)
     terms = loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, tr=cfg.tr,
                        centre_band=cfg.centre_band)
     return total_loss(terms, weights), terms
@@ -1034,8 +1145,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
 
     B = len(frames)
     dev = c2w.device
-    valid = depths > 0  # (B, H, W)
-    frac = min(f.valid_frac for f in frames)  # once a call
+    every = torch.ones_like(depths, dtype=torch.bool)  # (B, H, W): rays with depth or without
 
     # Pose increments as in track; frames before n_fixed are held (free = 0).
     rho = torch.zeros(B, 3, device=dev, requires_grad=B > n_fixed)
@@ -1058,13 +1168,13 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     loss = torch.zeros((), device=dev)
     for _ in range(iters):
         T = c2w @ se3_exp(torch.cat([rho, phi], -1) * free)  # (B, 4, 4)
-        uv = sample_pixels(valid, n, frac, gen).reshape(-1, 2)  # (R, 2)
+        uv = sample_pixels(every, n, 1.0, gen).reshape(-1, 2)  # (R, 2)
         u = uv[:, 0]
         v = uv[:, 1]
         rgb_m = colours[fid, v, u].float() / 255  # (R, 3)
         depth_m = depths[fid, v, u]  # (R,)
         loss, _ = frame_loss(model, cfg, K, uv, T[fid], rgb_m, depth_m, gen,
-                             weights=cfg.map_weights, outlier=float("inf"))
+                             weights=cfg.map_weights, outlier=float("inf"), holes=True)
 
         opt.zero_grad()
         loss.backward()

@@ -889,7 +889,7 @@ def test_a_ray_without_depth_or_outside_the_bound_is_skipped_by_every_term(why):
 
 def fake_render(error):
     """render_pixels standing in for the model: depth off by error (R,), colour 0, sdf 0."""
-    def render(model, cfg, rays_o, rays_d, depth_m, gen):
+    def render(model, cfg, rays_o, rays_d, depth_m, gen, holes=False):
         R = len(depth_m)
         z_vals = depth_m[:, None] + torch.linspace(-0.1, 0.1, 4)
         return torch.zeros(R, 3), depth_m - error[:R], torch.zeros(R, 4), z_vals
@@ -1389,22 +1389,113 @@ def test_mapping_rejects_no_ray_as_an_outlier(tiny_model, spy):
     assert [call["outlier"] for call in calls] == [float("inf")] * 2
 
 
-def test_every_window_frame_draws_its_share_of_rays_with_depth_however_sparse_its_depth(
+def test_mapping_draws_over_the_whole_image_and_tracking_among_pixels_with_depth(
         tiny_model, spy):
-    """One keyframe with depth on 2 % of its pixels beside one with depth everywhere: the
-    candidates are sized for the sparser, so both draw all their rays on measured depth."""
+    """Eq. (7) is over every ray: a window frame with depth on 2 % of its pixels gives about 98 %
+    of its rays without depth to mapping, which calls the loss with holes; the tracker draws
+    only pixels with depth from the same frame, and leaves holes off."""
     scene, cfg, model = tiny_model
     colour, depth, T = tiny_frame(scene, 0)
     sparse = torch.zeros_like(depth)
     sparse[30:33, 40:86] = depth[30:33, 40:86]  # 138 of 6912 pixels
     frames = [dfslam.make_keyframe(colour, d, T, scene.depth_scale) for d in (depth, sparse)]
-    assert frames[1].valid_frac < 0.021
     calls = spy("frame_loss")
-    dfslam.map_window(model, dataclasses.replace(cfg, map_pixels=400), scene.K, frames,
+    dfslam.map_window(model, dataclasses.replace(cfg, map_pixels=2000), scene.K, frames,
                       torch.Generator().manual_seed(0), iters=3, n_fixed=2)
     for call in calls:
-        per_frame = call["depth_m"].view(2, 200)
-        assert (per_frame > 0).all()
+        assert call["holes"] is True
+        per_frame = call["depth_m"].view(2, 1000)
+        assert (per_frame[0] > 0).all()
+        assert 0.95 < (per_frame[1] == 0).float().mean() < 1.0
+
+    calls.clear()
+    dfslam.track(model, dataclasses.replace(cfg, track_edge=0), scene.K, colour, sparse, T,
+                 torch.Generator().manual_seed(0))
+    assert calls
+    for call in calls:
+        assert not call.get("holes", False)
+        assert (call["depth_m"] > 0).all()
+
+
+def test_a_ray_without_depth_reaches_the_colour_term_alone_and_only_with_holes(spy):
+    """Ten rays, four without depth, rendering replaced (colour 0, depth 1 cm off): with holes
+    (mapping) the colour term averages all ten rays, without (tracking) the six with depth; the
+    depth term averages the six either way."""
+    n = 10
+    cfg = small_cfg()
+    spy("render_pixels", fake_render(torch.full((n,), 0.01)))
+    model = dfslam.SceneModel(cfg, [[-3, 3], [-3, 3], [-1, 5]])
+    uv = torch.full((n, 2), 30)
+    depth = torch.full((n,), 2.0)
+    depth[:4] = 0
+    rgb = torch.zeros(n, 3)
+    rgb[:4] = 1.0  # the rays without depth: error 1 a channel; the others 0
+    c2w = torch.eye(4).expand(n, 4, 4)
+
+    def terms(holes):
+        return dfslam.frame_loss(model, cfg, K_SMALL, uv, c2w, rgb, depth, None,
+                                 weights=cfg.map_weights, outlier=float("inf"), holes=holes)[1]
+    mapping = terms(True)
+    tracking = terms(False)
+    assert math.isclose(mapping.colour.item(), 4 / 10, rel_tol=1e-6)
+    assert tracking.colour.item() == 0
+    assert math.isclose(mapping.depth.item(), 0.01 ** 2, rel_tol=1e-4)
+    assert mapping.depth == tracking.depth
+
+
+def test_ray_exit_is_where_a_marched_ray_leaves_the_bound():
+    """ray_exit against marching each ray in 0.1 mm steps until it leaves the box."""
+    gen = torch.Generator().manual_seed(0)
+    bound = torch.tensor([[-1.0, 2.0], [-0.5, 1.5], [0.0, 3.0]])
+    rays_o = torch.rand(20, 3, generator=gen) * (bound[:, 1] - bound[:, 0]) + bound[:, 0]
+    rays_d = torch.randn(20, 3, generator=gen)
+    rays_d[0] = torch.tensor([0.0, 0.0, 1.0])  # two components 0
+    exit_depth = dfslam.ray_exit(rays_o, rays_d, bound)
+
+    t = torch.arange(0, 10, 1e-4)
+    for o, d, got in zip(rays_o, rays_d, exit_depth):
+        inside = dfslam.inside_bound(o + t[:, None] * d, bound)
+        marched = t[(~inside).nonzero()[0, 0]]
+        assert abs(got - marched) < 2e-4
+
+
+def test_sample_pdf_draws_depths_in_proportion_to_the_weights():
+    """Four bins of weights 1, 0, 3, 0 (unnormalised): a quarter of 40,000 draws lands in the
+    first, three quarters in the third, none in the empty ones, spread evenly within a bin."""
+    bins = torch.tensor([[0.0, 1.0, 2.0, 4.0, 5.0]]).expand(40_000, 5)
+    weights = torch.tensor([[1.0, 0.0, 3.0, 0.0]]).expand(40_000, 4)
+    z = dfslam.sample_pdf(bins, weights, 1, torch.Generator().manual_seed(0))[:, 0]
+    first = (z < 1).float().mean()
+    third = ((z >= 2) & (z < 4)).float().mean()
+    assert abs(first - 0.25) < 0.01
+    assert abs(third - 0.75) < 0.01
+    assert first + third > 0.999
+    assert abs(z[z >= 2].mean() - 3.0) < 0.02  # uniform within [2, 4)
+
+
+def test_a_ray_without_depth_is_sampled_to_the_bounds_exit_and_around_the_mapped_surface():
+    """A map whose surface is the plane z = 2 (its TSDF (2 - z) / tr, in units of tr) in a box
+    ending at z = 4: a ray along +z from the origin gets n_strat jittered depths over
+    [0, 4.01] (13 cm apart) and n_surf more where its weights are: in the stratum's bin
+    that first reaches the plane, within 20 cm of it (the strata alone put about 3 there)."""
+    cfg = dfslam.Config()
+
+    def plane_sdf(x):
+        return ((2.0 - x[:, 2]) / cfg.tr).clamp(-1, 1)
+    model = types.SimpleNamespace(geo=types.SimpleNamespace(bound=torch.tensor(
+        [[-1.0, 1.0], [-1.0, 1.0], [-1.0, 4.0]])), sdf=plane_sdf)
+    n = 200
+    rays_o = torch.zeros(n, 3)
+    rays_d = torch.tensor([[0.0, 0.0, 1.0]]).expand(n, 3)
+    z = dfslam.sample_z_without_depth(model, rays_o, rays_d, n_strat=cfg.n_strat,
+                                      n_surf=cfg.n_surf, beta=cfg.beta,
+                                      gen=torch.Generator().manual_seed(0))
+    assert z.shape == (n, cfg.n_strat + cfg.n_surf)
+    assert (z[:, 1:] >= z[:, :-1]).all()  # sorted
+    assert z.min() >= 0 and z.max() <= 4.01 + 1e-6
+    assert z.max() > 4.01 - 4.01 / (cfg.n_strat - 1)  # the last jittered stratum reaches the exit
+    near_plane = ((z - 2.0).abs() < 0.2).sum(-1)  # (n,)
+    assert (near_plane >= cfg.n_surf + 1).all()
 
 
 # ---- The SLAM loop (paper Sec. 3.3) ----------------------------------------------------------
