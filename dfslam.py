@@ -128,7 +128,7 @@ class Config:
     n_surf: int = 8  # authors (Replica): samples around the measured depth
     strat_far: float = 1.2  # authors: stratified samples end at 1.2 x measured depth
     surf_halfwidth: float = 1.5  # authors: surface samples span D +- 1.5 tr
-    detach_color_weights: bool = True  # authors (Replica): colour loss does not move geometry
+    detach_color_weights: bool = True  # authors' Replica: colour leaves geometry (TUM: False)
     volume_rendering: bool = False  # ablation (paper Fig. 8): decode each sample, then composite
     # -- losses (Sec. 3.3)
     track_weights: Losses = Losses(5.0, 0.1, 10.0, 5000.0, 50.0)  # authors' tracker (Replica)
@@ -147,7 +147,7 @@ class Config:
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
     map_iters: int = 15  # paper (Replica)
     map_iters_first: int = 1000  # authors: first frame, pose fixed, map only
-    map_window: int = 20  # authors' |W|; paper: |W|-2 co-visible keyframes + last + current
+    map_window: int = 20  # authors' |W|; paper: |W|-2 co-visible (here: ranked) + last + current
     map_lr_grid: float = 0.02  # authors: all factor grids
     map_lr_mlp: float = 0.001  # authors: both decoders
     map_lr_trans: float = 0.001  # authors: joint pose refinement, translation (m)
@@ -166,7 +166,7 @@ class Config:
     crop_edge: int = 0  # pixels cut from every border first (authors: TUM 8, ScanNet 10)
     bound_margin: float = 1.0  # metres added around a bound estimated from the first frame
     seed: int = 0  # same seed, device and thread count: the same trajectory
-    device: str = "auto"  # auto = cuda, then mps, then cpu
+    device: str = "auto"  # auto: cuda, else cpu; mps only when named (pick_device)
     lookup_split: int = 8  # ours: batches of points in trilinear_stacked, the CPU lookup
 
 
@@ -365,8 +365,13 @@ def sample_pdf(bins, weights, n, gen):
 #
 # Sizes: the paper's formula for the basis resolution has no reading in metres, so the authors'
 # code fixes a budget of parameters instead. The coefficient grid takes about $32^3$ cells, spread
-# by the bound's aspect; the basis grids share the rest, keeping the linear rise. The basis starts
-# as distinct smooth cosine (DCT) atoms, the coefficients as a constant.
+# by the bound's aspect; the basis grids share the rest, keeping the linear rise. The coefficients
+# start as a constant, the basis as the authors' separable cosine atoms. With 4 or 2 channels a
+# level, their formula gives $p = 2$ cosines an axis: the constant, and
+# $\cos(n\pi/2) = 1, 0, -1, 0$, which repeats every 4 cells (four samples a period: not smooth).
+# The 4 channels take 3-D atoms 0, 2, 4, 6 of the 8 (the 2 channels 0 and 4): the constant, and
+# that wave along the grid's H axis, its D axis, and both; none varies along W, which
+# `grid_sample` reads as x.
 
 
 # %%
@@ -384,30 +389,33 @@ def basis_resolutions(dims, resos, n_basis_params):
 
 
 def dct_atoms(channels, reso):
-    """The authors' basis init -> (1, C, R, R, R): `channels` of the p^3 separable atoms
-    cos(n k pi / p) (mean-free for k > 0, unit norm, p = 2 up to 7 channels). Distinct smooth
-    atoms give every channel a gradient at once; zeros would give none, noise a noisy map."""
+    """The authors' basis init -> (1, C, R, R, R) over (D, H, W): `channels` of the p^3
+    separable atoms, products of cos(n k pi / p) along each axis (mean-free for k > 0, unit
+    norm). p = 2 up to 7 channels, so the one non-constant 1-D atom is cos(n pi / 2) = 1, 0, -1,
+    0, repeating every 4 cells. Distinct atoms give every channel a gradient at once; zeros
+    would give none."""
     p = int(channels ** (1 / 3) + 1)  # 1-D atoms per axis
     n = torch.arange(reso)
 
     waves = [torch.cos(n * k * math.pi / p) for k in range(p)]
     atoms_1d = [waves[0]] + [w - w.mean() for w in waves[1:]]
 
-    # Channel c takes the 3-D atom k (its digits in base p are the x, y, z frequencies), k
-    # spread evenly over the p^3 of them.
+    # Channel c takes the 3-D atom k, k spread evenly over the p^3 of them; k's digits in base p
+    # are its frequencies along D, H, W (grid_sample's z, y, x). With p = 2 the picks are 0, 2, 4,
+    # 6 (or 0, 4): even, so their W digit is 0 and none varies along x.
     picks = [part[0] for part in np.array_split(np.arange(p ** 3), channels)]
     volumes = []
     for k in picks:
-        ax = atoms_1d[k // p ** 2]
-        ay = atoms_1d[k // p % p]
-        az = atoms_1d[k % p]
-        volume = torch.einsum("i,j,k->ijk", ax, ay, az)  # (R, R, R)
+        along_d = atoms_1d[k // p ** 2]
+        along_h = atoms_1d[k // p % p]
+        along_w = atoms_1d[k % p]
+        volume = torch.einsum("i,j,k->ijk", along_d, along_h, along_w)  # (D, H, W) = (R, R, R)
         volumes.append(volume / volume.norm())
     return torch.stack(volumes)[None]  # (1, C, R, R, R)
 
 
 # %% [markdown]
-# ### Tiling: what keeps the model's size fixed
+# ### Tiling: how a fixed budget reaches fine cells
 #
 # The paper does not describe this step: it is the authors' code, taken from Factor Fields (which
 # the paper cites, with TensoRF, as the inspiration for its dictionary factors). A basis level is
@@ -420,13 +428,16 @@ def dct_atoms(channels, reso):
 # $$
 #
 # so the basis grids hold a dictionary of local patterns, reused in every tile, and what differs
-# from place to place is carried by the coefficient grid, whose cells cover the bound once. The
-# number of parameters therefore does not depend on the size of the scene (the paper's Fig. 7),
-# and the price is resolution. The periods are set from $M$, the bound's largest extent: a larger
-# bound makes every tile and every cell larger in proportion, each level repeats the same number
-# of times across it, and the finest geometry level keeps about $M / 384$ metres a cell ($M / 768$
-# for appearance): 1 cm across a 3.8 m room, 10 cm across a 40 m cube. The model's size stays fixed
-# because its resolution falls as the scene grows.
+# from place to place is carried by the coefficient grid, whose cells cover the bound once. What
+# keeps the model's size fixed whatever the scene's (the paper's Fig. 7) is the budget; what
+# tiling buys is how fine its cells get for that budget. The periods are set from $M$, the
+# bound's largest extent: a larger bound makes every tile and every cell larger in proportion,
+# each level repeats the same number of times across it, and the finest geometry level keeps
+# about $M / 384$ metres a cell ($M / 768$ for appearance): 1 cm across a 3.8 m room, 10 cm across
+# a 40 m cube. At the authors' room0 bound ($M = 11.8$ m) that level is a grid of 99 nodes
+# repeating every $M \cdot 99 / 384 = 3.0$ m, cells of 3.1 cm; a dense 18-channel grid of such
+# cells over the same bound would hold $4.3 \cdot 10^8$ parameters, 81 times the geometry's
+# budget. The price of a fixed size is resolution, which falls as the scene grows.
 
 
 # %%
@@ -445,8 +456,8 @@ def trilinear(grid, t, align_corners):
 
 
 def periodic_coords(x, origin, period):
-    """The authors' sawtooth map to [0, 1)^3 in each point's tile (P, 3): tiling is what keeps
-    the model's size fixed whatever the scene's (the paper's Fig. 7)."""
+    """The authors' sawtooth map to [0, 1)^3 in each point's tile (P, 3): one small grid read
+    again in every tile, which is how a fixed budget reaches cells of about M / 384."""
     return torch.remainder(x - origin, period) / period
 
 
@@ -584,9 +595,17 @@ class SceneModel(nn.Module):
 # and $1 - e^{-\beta}$, that the ray ends at sample $i$, with no spacing between samples in it
 # (NeRF's $1 - e^{-\sigma \delta}$ needs one; this does not). Eq. (3)'s weight is one opacity times
 # the transmittances $1 - \sigma_j$ of the samples before it, so it is never negative, and the
-# weights telescope: $\sum_i w_i = 1 - \prod_i (1 - \sigma_i) \leq 1$. With $\beta = 10$ the opacity
-# is almost 1 once $s < 0$ and almost 0 for $s > 0.5$: the weight gathers where $s$ crosses zero,
-# and Eq. (4) turns that into a depth. The product runs over samples sorted by depth.
+# weights telescope: $\sum_i w_i = 1 - \prod_i (1 - \sigma_i) \leq 1$. The product runs over
+# samples sorted by depth.
+#
+# Where the weight gathers: not at the zero crossing, but in front of it. With $\beta = 10$ the
+# opacity is 0.07 at $s = 0.5$, 0.38 at $s = 0.3$, 0.70 at $s = 0.2$ and 0.99 at $s = 0$, so a
+# ray's transmittance is mostly spent while $s$ falls from 0.3 to 0.1, that is 0.6 to 1.8 cm
+# ($tr = 6$ cm) before the surface, and its weight peaks there (where exactly depends on the
+# samples' spacing). Eq. (4)'s depth inherits that bias. The losses then pull against each
+# other: Eq. (10) puts $s$'s zero on the measured depth $D$, while Eq. (8) wants
+# $\sum_i w_i z_i = D$, which needs the zero 1-2 cm behind $D$. The fit settles between the two;
+# the README's ray figure shows where, on data/tiny.
 
 
 # %%
@@ -633,9 +652,10 @@ def render_depth(weights, z_vals):
 # all of it, a gap of $(1 - \sum_i w_i) W_2 b_1$ (a test shows both, on bias-free decoders). The
 # real decoder has all three, so they differ. The paper's Fig. 8 shows the integrated feature
 # rendering colour as well, 60 % faster (its Table 6 gives the ablation's reconstruction, Tables
-# 7-8 its tracking); `--volume-rendering true` runs the other. As in the authors' code, the
-# colour loss does not reach the weights ($w$ is detached in Eq. (5)), so colour cannot bend the
-# geometry.
+# 7-8 its tracking); `--volume-rendering true` runs the other. As in the authors' Replica
+# configs, the colour loss does not reach the weights by default ($w$ is detached in Eq. (5)), so
+# colour cannot bend the geometry; their TUM and ScanNet configs let it
+# (`weight_c_requires_grad: True`), and so do the scenes this repository's converters write.
 
 
 # %%
@@ -712,7 +732,7 @@ def sample_z_without_depth(model, rays_o, rays_d, *, n_strat, n_surf, beta, gen)
 
 def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen, holes=False):
     """Render rays (R, 3), sampling around the measured depth depth_m (R,) -> rgb (R, 3),
-    depth (R,), sdf (R, S), z_vals (R, S). With `holes` (mapping, whole pictures), a ray without
+    depth (R,), sdf (R, S), z_vals (R, S). With `holes` (mapping), a ray without
     depth is sampled as sample_z_without_depth; without, its samples are meaningless (tracking
     drops such rays)."""
     z_vals = sample_z(
@@ -1034,8 +1054,13 @@ def track(model, cfg, K, colour, depth, T_init, gen, n=0):
 # ### Mapping: keyframes and the window
 #
 # Every $k = 4$th frame (and the last) is mapped and then kept as a keyframe. Its window holds
-# $|W|$ frames: the $|W| - 2$ earlier keyframes that see most of what the current frame sees, the
-# last keyframe, and the current frame; $R_m = 4000$ rays are spread evenly over them.
+# $|W|$ frames, as the paper has it: $|W| - 2$ co-visible earlier keyframes, the last keyframe,
+# and the current frame; $R_m = 4000$ rays are spread evenly over them. Which keyframes count as
+# co-visible is this file's reading: the $|W| - 2$ that see most of what the current frame sees,
+# ranked. The authors' code draws them at random instead: with its $|W| = 20$, up to 19 among
+# the keyframes that overlap the current frame at all (Replica's `'overlap'`) or among all of
+# them (TUM and ScanNet: `'global'`), plus the last two keyframes and the current frame. The
+# README lists this as a departure.
 #
 # Why rank by co-visibility and not take the latest keyframes: mapping must correct the map where
 # the current frame looks, and the frames that pin those surfaces are the ones that saw them,
@@ -1632,8 +1657,35 @@ STEPS_HEADER = "# frame track_loss track_ms map_loss map_ms dist_cm\n"
 
 
 # %%
+def loop_operations(device):
+    """The operations the loop needs that a backend may lack, each run once on tiny tensors on
+    `device` -> the name of the first that fails, or "" when all run."""
+    grid = torch.rand(1, 2, 3, 3, 3, device=device, requires_grad=True)
+    t = torch.rand(5, 3, device=device)
+    x = torch.rand(4, 4, device=device) + 4 * torch.eye(4, device=device)
+
+    def backward(grid, t):
+        trilinear(grid, t, True).sum().backward()
+
+    probes = [
+        ("3-D grid_sample", trilinear, (grid, t, True)),
+        ("3-D grid_sample's backward", backward, (grid, t)),
+        ("cumprod", torch.cumprod, (x, -1)),
+        ("searchsorted", torch.searchsorted, (x.cumsum(-1), x)),
+        ("linalg.svd", torch.linalg.svd, (x,)),
+        ("linalg.inv", torch.linalg.inv, (x,)),
+    ]
+    for name, op, args in probes:
+        try:
+            op(*args)
+        except (RuntimeError, NotImplementedError):
+            return name
+    return ""
+
+
 def pick_device(name):
-    """The device named, or for 'auto' the first of cuda, mps, cpu that is available."""
+    """The device named, or for 'auto' cuda if available, else the cpu. MPS only when asked,
+    and only if loop_operations all run there (one line naming the missing one, else)."""
     mps = getattr(torch.backends, "mps", None)
     available = {
         "cuda": torch.cuda.is_available(),
@@ -1642,8 +1694,13 @@ def pick_device(name):
     }
     have = [k for k, ok in available.items() if ok]
     if name == "auto":
-        name = have[0]
-    need(available.get(name.split(":")[0]), f"--device {name}: not available here (have {have})")
+        name = "cuda" if available["cuda"] else "cpu"
+    kind = name.split(":")[0]
+    need(available.get(kind), f"--device {name}: not available here (have {have})")
+    if kind == "mps":
+        missing = loop_operations(torch.device(name))
+        need(not missing, f"--device mps: torch {torch.__version__} lacks {missing} on MPS; "
+                          "a newer torch may have it, or use --device cpu")
     return torch.device(name)
 
 

@@ -9,6 +9,7 @@ then the tools' in data/.
 import argparse
 import copy
 import dataclasses
+import functools
 import importlib.util
 import inspect
 import io
@@ -20,6 +21,7 @@ import shutil
 import sys
 import time
 import types
+import warnings
 
 import imageio.v3 as iio
 import numpy as np
@@ -922,6 +924,25 @@ def test_tracking_skips_rays_whose_depth_error_is_an_outlier(spy):
     assert masked.colour == kept.colour
 
 
+def test_the_outlier_median_is_over_the_rays_with_depth_inside_the_bound():
+    """Four rays with depth inside the bound, errors 1, 1, 1 and 20 cm; four without depth and
+    four whose measured point lies outside, rendered 50 cm off. Over the four, the median is
+    1 cm and the 20 cm ray is an outlier (> 10 cm); over every drawn ray it would be 50 cm, and
+    nothing would be."""
+    bound = torch.tensor([[-1.0, 1.0], [-1.0, 1.0], [0.0, 3.0]])
+    n = 12
+    rays_o = torch.zeros(n, 3)
+    rays_d = torch.tensor([[0.0, 0.0, 1.0]]).expand(n, 3)
+    depth_m = torch.tensor([2.0] * 4 + [0.0] * 4 + [5.0] * 4)
+    depth = depth_m - torch.tensor([0.01, 0.01, 0.01, 0.2] + [-0.5] * 8)  # rendered
+    seen, geo = dfslam.rays_seen(bound, rays_o, rays_d, depth_m, depth, 10.0)
+    assert geo.tolist() == [True, True, True, False] + [False] * 8
+    assert seen.tolist() == [True] * 4 + [False] * 8
+    seen_map, geo_map = dfslam.rays_seen(bound, rays_o, rays_d, depth_m, depth, 10.0, holes=True)
+    assert seen_map.tolist() == [True] * 8 + [False] * 4  # mapping's colour: the holes too
+    assert geo_map.tolist() == geo.tolist()
+
+
 def test_an_outlier_is_more_than_10_medians_off_on_either_side_of_the_measured_depth(spy):
     """Errors of 1 cm on most rays: a ray rendered 1 m *beyond* its measured depth is an
     outlier as much as one 1 m in front; 9.9 cm off (9.9 medians) stays, 10.1 cm goes."""
@@ -1803,6 +1824,16 @@ def test_the_benchmark_prints_each_hot_path_step_side_by_side(capsys):
     assert re.search(r"peak memory .* \d+\.\d\d GiB", out)
 
 
+def test_the_benchmark_on_cuda_without_cuda_exits_2_saying_so(capsys):
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    benchmark = data_script("benchmark")
+    with pytest.raises(SystemExit) as e:
+        benchmark.main(["--scene", TINY, "--device", "cuda"])
+    assert e.value.code == 2
+    assert "--device cuda: no CUDA here" in capsys.readouterr().err
+
+
 def test_the_benchmark_reports_ms_a_step_and_the_ratio_of_copy_0_to_the_last(monkeypatch,
                                                                             capsys):
     """Two copies of known speed, each step a call of 2 that sleeps 20 and 40 ms: 10 and 20 ms
@@ -2083,6 +2114,22 @@ def test_ate_is_zero_after_a_rigid_motion_and_measures_noise():
     offset[1::2, 0] = -0.01
     assert abs(dfslam.ate(gt + offset, gt)["ate_rmse_cm"] - 1.0) < 0.01
 
+def test_ate_median_is_the_median_of_the_per_frame_errors():
+    """Seven cameras: one at the centre on the truth, the six on the axes pushed outward in
+    pairs by 1, 2 and 10 cm (the fit stays the identity: symmetric). The per-frame errors are
+    0, 1, 1, 2, 2, 10, 10: median 2 cm, unlike the mean (3.71) or the RMSE (5.76)."""
+    axes = np.concatenate([np.eye(3), -np.eye(3)])
+    gt = np.concatenate([np.zeros((1, 3)), axes])
+    push_cm = np.array([0, 1, 2, 10, 1, 2, 10])
+    est = gt * (1 + push_cm[:, None] / 100)
+    R, t = dfslam.align_rigid(est, gt)
+    assert np.allclose(R, np.eye(3)) and np.allclose(t, 0)
+    m = dfslam.ate(est, gt)
+    assert m["ate_median_cm"] == pytest.approx(2.0)
+    assert m["ate_mean_cm"] == pytest.approx(26 / 7)
+    assert m["ate_max_cm"] == pytest.approx(10.0)
+
+
 def test_ate_rmse_is_the_root_of_the_mean_square_not_the_mean():
     """Four cameras 1 cm off and four 3 cm off, out of the plane in a pattern the rigid fit
     cannot absorb: RMSE sqrt(5) = 2.236 cm, mean 2, median 2, max 3."""
@@ -2289,6 +2336,35 @@ def test_an_unavailable_device_exits_2(capsys):
     assert dfslam.main(["--scene", TINY, "--device", "cuda"]) == 2
     err = capsys.readouterr().err
     assert "--device cuda: not available here (have ['cpu'" in err
+
+
+def test_auto_picks_cuda_else_the_cpu_and_never_mps(monkeypatch):
+    """--device auto on a Mac (MPS present, no CUDA) picks the CPU; with CUDA, CUDA."""
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert dfslam.pick_device("auto") == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert dfslam.pick_device("auto") == torch.device("cuda")
+
+
+def test_the_loop_operations_run_on_the_cpu_and_a_missing_one_is_named(monkeypatch):
+    assert dfslam.loop_operations(torch.device("cpu")) == ""
+
+    def missing(*args, **kwargs):
+        raise NotImplementedError("The operator 'aten::linalg_svd' is not implemented")
+    monkeypatch.setattr(torch.linalg, "svd", missing)
+    assert dfslam.loop_operations(torch.device("cpu")) == "linalg.svd"
+
+
+def test_mps_when_asked_lacking_an_operation_exits_2_with_one_line(monkeypatch, capsys):
+    """MPS runs only when named, and only where every operation of the loop runs: else one
+    line names the missing operation and this torch's version."""
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: True)
+    monkeypatch.setattr(dfslam, "loop_operations", lambda device: "3-D grid_sample's backward")
+    assert dfslam.main(["--scene", TINY, "--device", "mps"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert f"torch {torch.__version__} lacks 3-D grid_sample's backward on MPS" in err
 
 
 def test_every_config_field_is_a_flag_with_its_comment_as_help():
@@ -2615,33 +2691,71 @@ def test_loss_weights_from_scene_json_as_a_list_or_by_name():
     assert dfslam.as_config({"basis_dims": levels}).basis_dims == tuple(levels)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_tracking_and_mapping_iterations_never_wait_for_the_host(tiny_model, monkeypatch):
-    """Every step of an iteration (pose, pixel draw, loss, backward, Adam) under CUDA's sync
-    check, which raises on any host synchronisation; the once-a-frame .item() stays outside."""
+CUDA_SYNCS_TRACK = 0  # host syncs an Adam iteration of tracking, by reading (the note lists them)
+CUDA_SYNCS_MAP = 6  # a mapping iteration whose rays include some without depth (its holes)
+
+
+def host_syncs(fn):
+    """How many times fn() makes the host wait for CUDA (sync_debug_mode 'warn' warns each)."""
+    torch.cuda.synchronize()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            fn()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    return sum("synchroniz" in str(w.message) for w in caught)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (none on this machine)")
+def test_the_paper_loop_on_cuda_is_close_to_the_cpu_and_waits_for_the_host_as_stated(
+        tmp_path, tiny_model):
+    """data/tiny's first 8 frames on CUDA and on the CPU at the same seed: tracking, mapping
+    with joint refinement, the outputs, load_map and the evaluation's renders all run on CUDA;
+    ATE and each position agree within 0.5 cm, PSNR within 1.5 dB (the random streams differ,
+    and CUDA sums grid_sample's gradients in any order). Then the host syncs an iteration,
+    counted from the difference of 6 and 3 iterations, stay within CUDA_SYNCS_*."""
+    runs = {}
+    for device in ("cpu", "cuda"):
+        out = str(tmp_path / device)
+        args = ["--scene", TINY, "--frames", "8", "--joint-after", "1", "--device", device]
+        assert dfslam.main([*args, "--out", out]) == 0
+        assert evaluate.main([out, "--device", device]) == 0
+        with open(os.path.join(out, "metrics.json")) as f:
+            runs[device] = json.load(f), np.loadtxt(os.path.join(out, "traj_est.txt"))
+        model, _, _ = reconstruct.load_map(os.path.join(out, "map.pt"), device)
+        assert next(model.parameters()).device.type == device
+    (m_cpu, t_cpu), (m_gpu, t_gpu) = runs["cpu"], runs["cuda"]
+    for key in ("ate_rmse_cm", "depth_l1_cm", "psnr_db"):
+        assert math.isfinite(m_gpu[key])
+    assert abs(m_gpu["ate_rmse_cm"] - m_cpu["ate_rmse_cm"]) < 0.5
+    assert np.abs(t_gpu[:, 1:4] - t_cpu[:, 1:4]).max() < 0.005
+    assert abs(m_gpu["psnr_db"] - m_cpu["psnr_db"]) < 1.5
+
     scene, cfg, _ = tiny_model
     model = dfslam.SceneModel(cfg, scene.bound).cuda()
     colour, depth = (t.cuda() for t in dfslam.read_frame(scene, 2))
     T = torch.tensor(scene.poses[2], dtype=torch.float32).cuda()
     g = torch.Generator("cuda")
-    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
-    one = dataclasses.replace(cfg, track_iters=2, map_iters=2)
-    dfslam.track(model, one, scene.K, colour, depth, T, g)  # warm-up: kernels, caches
+    holed = depth.clone()
+    holed[:, :20] = 0  # rays without depth reach mapping's colour term
+    kf = dfslam.make_keyframe(colour, holed, T, scene.depth_scale)
 
-    def strict(fn):
-        def checked(*args, **kwargs):
-            torch.cuda.set_sync_debug_mode("error")
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                torch.cuda.set_sync_debug_mode("default")
-        return checked
-    for name in ("frame_loss", "sample_pixels", "se3_exp"):
-        monkeypatch.setattr(dfslam, name, strict(getattr(dfslam, name)))
-    monkeypatch.setattr(torch.Tensor, "backward", strict(torch.Tensor.backward))
-    monkeypatch.setattr(torch.optim.Adam, "step", strict(torch.optim.Adam.step))
-    dfslam.track(model, one, scene.K, colour, depth, T, g)
-    dfslam.map_window(model, one, scene.K, [kf, kf], g, iters=2, n_fixed=1)
+    def tracking(n):
+        cfg_n = dataclasses.replace(cfg, track_iters=n)
+        return host_syncs(functools.partial(dfslam.track, model, cfg_n, scene.K, colour, depth,
+                                            T, g))
+
+    def mapping(n):
+        return host_syncs(functools.partial(dfslam.map_window, model, cfg, scene.K, [kf, kf], g,
+                                            iters=n, n_fixed=1))
+    tracking(2)  # kernels, caches
+    per_track = (tracking(6) - tracking(3)) / 3
+    per_map = (mapping(6) - mapping(3)) / 3
+    print(f"host syncs an iteration on CUDA: tracking {per_track:.1f}, mapping {per_map:.1f}")
+    assert per_track <= CUDA_SYNCS_TRACK
+    assert per_map <= CUDA_SYNCS_MAP
 
 
 def test_slow_same_seed_same_trajectory_on_1_and_3_threads(tmp_path):
@@ -3395,6 +3509,19 @@ class Sphere(torch.nn.Module):
 
     def sdf(self, x):
         return (x - self.centre).norm(dim=-1) - self.radius
+
+
+def test_surface_samples_are_drawn_by_area_not_a_triangle_at_random():
+    """Two triangles of areas 1 and 9: a tenth of the samples land on the small one (a triangle
+    drawn at random would give half), spread evenly over each (their mean: its centroid)."""
+    verts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0],
+                      [5, 0, 0], [8, 0, 0], [5, 3, 0]])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    points = evaluate.sample_surface(verts, faces, 40_000, 0)
+    small = points[:, 0] < 2
+    assert abs(small.mean() - 0.1) < 0.01
+    assert np.allclose(points[small].mean(0), [1 / 3, 1 / 3, 0], atol=0.01)
+    assert np.allclose(points[~small].mean(0), [6, 1, 0], atol=0.02)
 
 
 def test_mesh_of_an_analytic_sphere_is_within_half_a_voxel():

@@ -7,6 +7,7 @@ a profile by operator.
         --out data/room0_synth                                   # once, about 3 minutes
     python data/benchmark.py --scene data/room0_synth --lookup-split 2
     python data/benchmark.py --code /tmp/old/dfslam.py dfslam.py   # two copies side by side
+    python data/benchmark.py --device cuda                         # on a GPU
 
 Each step is timed on a map fitted briefly to frame 0 (`--fit` iterations; a step's cost does not
 depend on how well the map fits), frame 1 tracked from frame 0's pose (or, for a single step, its
@@ -17,6 +18,9 @@ alike; printed: the median of `--repeats` rounds, the fastest, and the ratio of 
 with `--profile`, the operators one tracking frame and one mapping iteration spend their time
 in. Time it alone: two torch processes on two cores slow each other many times over. The
 seconds a frame of the whole loop are the README's Table 5 command's (its steps.txt).
+On CUDA (`--device cuda`) the model runs the paper's lookup, every timing waits for the GPU
+before and after (torch.cuda.synchronize), and the memory printed is the GPU's peak
+(torch.cuda.max_memory_allocated) beside the process's.
 """
 import argparse
 import importlib.util
@@ -41,31 +45,41 @@ def load_code(path, name):
     return module
 
 
-def profile_table(fn, rows):
+def profile_table(fn, rows, device):
     """The operators fn() spends most of its own time in, as torch.profiler's table."""
     from torch.profiler import ProfilerActivity, profile
 
     fn()
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    activities = [ProfilerActivity.CPU]
+    sort_by = "self_cpu_time_total"
+    if device.startswith("cuda"):
+        activities.append(ProfilerActivity.CUDA)
+        sort_by = "self_cuda_time_total"
+    with profile(activities=activities) as prof:
         fn()
-    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+    return prof.key_averages().table(sort_by=sort_by, row_limit=rows)
 
 
 def hot_path(df, args):
     """The functions to time, on one copy df of dfslam: {name: fn()}, each run on the same map,
     frame and window (the same seeds)."""
     scene = df.load_scene(args.scene)
-    cfg = df.as_config({**scene.config, "lookup_split": args.lookup_split, "device": "cpu"})
+    cfg = df.as_config({**scene.config, "lookup_split": args.lookup_split,
+                        "device": args.device})
     scene = df.prepare_scene(scene, cfg)
+    dev = torch.device(args.device)
     torch.manual_seed(0)
-    gen = torch.Generator().manual_seed(0)
-    model = df.SceneModel(cfg, scene.bound, df.cpu_lookup(cfg.lookup_split))
+    gen = torch.Generator(dev).manual_seed(0)
+    if dev.type == "cpu":
+        model = df.SceneModel(cfg, scene.bound, df.cpu_lookup(cfg.lookup_split))
+    else:  # the paper's lookup
+        model = df.SceneModel(cfg, scene.bound).to(dev)
     n_params = sum(q.numel() for q in model.parameters())
     print(f"{df.__file__}: {scene.name} {scene.W}x{scene.H}, {n_params:,} parameters, "
-          f"{torch.get_num_threads()} threads, lookup_split {cfg.lookup_split}")
+          f"{dev}, {torch.get_num_threads()} threads, lookup_split {cfg.lookup_split}")
 
-    poses = torch.tensor(scene.poses, dtype=torch.float32)
-    frames = [df.read_frame(scene, i) for i in range(args.window)]
+    poses = torch.tensor(scene.poses, dtype=torch.float32, device=dev)
+    frames = [[t.to(dev) for t in df.read_frame(scene, i)] for i in range(args.window)]
     keyframes = [df.make_keyframe(c, d, poses[i], scene.depth_scale, i)
                  for i, (c, d) in enumerate(frames)]
     t0 = time.perf_counter()
@@ -116,12 +130,26 @@ def main(argv=None):
                    help="the dfslam.py to time (default: this checkout's); several: side by "
                         "side, their runs interleaved")
     p.add_argument("--lookup-split", type=int, default=2)
+    p.add_argument("--device", default="cpu", help="cpu or cuda (a GPU: timed with synchronize)")
     p.add_argument("--fit", type=int, default=30, help="mapping iterations on frame 0 first")
     p.add_argument("--window", type=int, default=5, help="keyframes in the mapping window")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--profile", action="store_true", help="print a profile by operator")
     p.add_argument("--rows", type=int, default=18, help="operators in each profile")
     args = p.parse_args(argv)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        p.error("--device cuda: no CUDA here")
+    cuda = args.device.startswith("cuda")
+
+    def timed(fn, count):
+        """ms a count of fn(), the GPU's queue drained before and after."""
+        if cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if cuda:
+            torch.cuda.synchronize()
+        return 1e3 * (time.perf_counter() - t0) / count
 
     codes = [hot_path(load_code(path, f"dfslam_{k}"), args) for k, path in enumerate(args.code)]
     times = [{name: [] for name in fns} for fns in codes]
@@ -131,9 +159,7 @@ def main(argv=None):
     for _ in range(args.repeats):  # interleaved: each copy meets the machine's moods alike
         for fns, spent in zip(codes, times):
             for name, (fn, count) in fns.items():
-                t0 = time.perf_counter()
-                fn()
-                spent[name].append(1e3 * (time.perf_counter() - t0) / count)
+                spent[name].append(timed(fn, count))
 
     several = len(codes) > 1
     print(f"\nms: the median of {args.repeats} runs (the fastest)"
@@ -150,12 +176,16 @@ def main(argv=None):
         print(f"{name:44s} {text}{ratio}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
     print(f"peak memory (RSS, the whole process) {peak:.2f} GiB")
+    if cuda:
+        gpu = torch.cuda.max_memory_allocated() / 2 ** 30
+        name = torch.cuda.get_device_name()
+        print(f"peak GPU memory (max_memory_allocated) {gpu:.2f} GiB, {name}")
 
     if args.profile:
         for k, fns in enumerate(codes):
             for name in (names[2], names[4]):  # a tracking frame, a mapping iteration
                 print(f"\n## copy {k}, {name.split(',')[0]}: operators by their own time\n")
-                print(profile_table(fns[name][0], args.rows))
+                print(profile_table(fns[name][0], args.rows, args.device))
 
 
 if __name__ == "__main__":

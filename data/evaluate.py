@@ -8,13 +8,16 @@ and the ground truth, and the figures of the method at work.
 It reads what the run wrote (metrics.json names the scene, config.json and map.pt hold the
 run's Config, map and poses as tracked) through dfslam.py's own functions, then:
 - data/reconstruct.py: mesh.ply, and every eval_every-th input view re-rendered at its estimated
-  pose, for depth L1 and PSNR (n_pictures of them drawn as view_NNNNNN.png);
-- with the scene's mesh_gt.ply (or --gt-mesh) and ground-truth poses, the mesh columns of the
-  paper's Table 1 by the NICE-SLAM protocol: the ground-truth mesh is culled as the run culled
-  its own (faces that no input view saw are dropped, with the views at their ground-truth
-  poses); mesh_samples points are drawn on each mesh by area; accuracy is the mean distance from
-  a reconstructed sample to the nearest ground-truth one, completion the reverse, and the
-  completion ratio the % of ground-truth samples within comp_threshold of the reconstruction;
+  pose, for depth L1 and PSNR (n_pictures of them drawn as view_NNNNNN.png). Not the paper's
+  depth L1: the authors' eval_recon.py renders 1000 random views of both meshes; this scores the
+  input views, re-rendered from the map at the estimated poses;
+- with the scene's mesh_gt.ply (or --gt-mesh) and ground-truth poses, accuracy, completion and
+  completion ratio as NICE-SLAM defines them, with NICE-SLAM's 200,000 samples a mesh and no
+  alignment (the authors' eval_recon.py: 450,000, ICP first): the ground-truth mesh is culled
+  as the run culled its own (faces that no input view saw are dropped, with the views at their
+  ground-truth poses); mesh_samples points are drawn on each mesh by area; accuracy is the mean
+  distance from a reconstructed sample to the nearest ground-truth one, completion the reverse,
+  and the completion ratio the % of ground-truth samples within comp_threshold of it;
 - data/figures.py: the six figures in figures/ and trajectory.png;
 - data/blend.py (ours): traj_blend.txt, the refined keyframes with the frames between blended.
 The numbers are added to the run's metrics.json as each is known, and the row is printed.

@@ -853,8 +853,9 @@ def figure_of_glance(scene, ids, est, steps):
 # %% [markdown]
 # ### Model size against scene size (Fig. 7)
 #
-# `SceneModel`'s parameters on cubes of 1 to 40 m stay the same, since the basis is tiled; the
-# price is resolution, since the tiles, and so the cells, grow with the scene (`SceneModel`'s
+# `SceneModel`'s parameters on cubes of 1 to 40 m stay the same: the budget fixes them, and
+# tiling is what lets that budget reach cells as fine as M / 384. The price is resolution,
+# since the tiles, and so the cells, grow with the scene (`SceneModel`'s
 # periods follow the bound's largest extent). Two dense grids of as many channels compare like
 # with like: one with cells as fine as the factor grids' finest at each size (as many parameters
 # at every size, about 100 times ours), and one whose cells stay as fine as this map's (it grows

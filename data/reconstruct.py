@@ -50,8 +50,8 @@ need = dfslam.need
 class EvalConfig:
     # -- reconstruction and evaluation (the authors' meshing; the field's protocol)
     mesh_voxel: float = 0.01  # authors (Replica): marching-cubes grid spacing (m)
-    mesh_samples: int = 200_000  # NICE-SLAM protocol: surface samples per mesh for acc / comp
-    comp_threshold: float = 0.05  # NICE-SLAM protocol: completion ratio counts gt within 5 cm
+    mesh_samples: int = 200_000  # NICE-SLAM's samples a mesh for acc / comp (authors' 450,000)
+    comp_threshold: float = 0.05  # NICE-SLAM's: completion ratio counts gt within 5 cm
     eval_every: int = 4  # re-render every k-th input view for depth L1 and PSNR
     eval_pixels: int = 8192  # ours: a view is scored on this many of its pixels with depth (0: all)
     n_pictures: int = 3  # input | rendered | error pictures written
@@ -274,7 +274,9 @@ def read_ply(path):
 # Every `eval_every`-th input view is rendered again at its estimated pose, sampled as training
 # samples it; depth L1 and PSNR compare it with the input on `eval_pixels` of its pixels with
 # depth, drawn at random (all of them where it has fewer). The views a picture shows are rendered
-# whole. Ours: the paper's Table 1 renders the mesh at 1000 views, which needs a display.
+# whole (every pixel with depth). Ours, and another quantity
+# than the paper's depth L1, which the authors' eval_recon.py takes from 1000 random views of
+# the two meshes (a renderer with a display).
 
 
 # %%
