@@ -1302,11 +1302,10 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker=track
 #
 # Not part of the paper. A CPU's 3-D `grid_sample` is not vectorised, its 2-D one is: stacking a
 # grid's z-slices into one tall image and blending two bilinear lookups along z gives the same
-# values (a test), faster: measured on a 2-core Xeon, whole iterations at the paper's settings (a
-# room0-sized bound, 2000 tracking rays, 4000 mapping rays over 10 keyframes, 40 samples a ray),
-# medians of 3 interleaved rounds, tracking 1479 -> 507 ms (2.9 x), mapping 3674 -> 1754 ms
-# (2.1 x) against `trilinear`. `run` hands it to the model on a CPU; the method above uses
-# `trilinear`.
+# values (a test), faster: 2.9 x a tracking and 2.1 x a mapping iteration against `trilinear` at
+# the paper's settings (10 keyframes; a 2-core Xeon, an earlier build, side by side). The
+# README's Table 5 gives this build's times with it (5 keyframes, another machine). `run` hands
+# it to the model on a CPU; the method above uses `trilinear`.
 
 
 # %%
