@@ -165,7 +165,7 @@ class Config:
     downscale: int = 1  # shrink images and intrinsics together by this factor
     crop_edge: int = 0  # pixels cut from every border first (authors: TUM 8, ScanNet 10)
     bound_margin: float = 1.0  # metres added around a bound estimated from the first frame
-    seed: int = 0  # same seed, device and thread count: the same trajectory
+    seed: int = 0  # on a CPU, same seed and threads: same bytes (CUDA: close, not equal)
     device: str = "auto"  # auto: cuda, else cpu; mps only when named (pick_device)
     lookup_split: int = 8  # ours: batches of points in trilinear_stacked, the CPU lookup
 
@@ -715,18 +715,19 @@ def composite(color_decoder, sdf, f_a, z_vals, *, beta, detach_color_weights,
 
 # %%
 def sample_z_without_depth(model, rays_o, rays_d, *, n_strat, n_surf, beta, gen):
-    """Depths of samples (R, S) along rays (R, 3) without a measured depth, as the authors'
-    mapper places them: n_strat evenly from the camera to 1 cm past where the ray leaves the
-    bound, jittered; then n_surf more drawn by the weights, Eq. (3), the map gives those."""
-    far = ray_exit(rays_o, rays_d, model.geo.bound) + 0.01  # (R,)
-    t = torch.linspace(0, 1, n_strat, device=far.device)
-    z = jitter(far[:, None] * t, gen)  # (R, n_strat)
+    """Depths of samples (R, S) along rays (R, 3) without a measured depth, placed as the
+    authors' mapper places them, and like theirs without a gradient (to the pose, say): n_strat
+    evenly from the camera to 1 cm past where the ray leaves the bound, jittered; then n_surf
+    more drawn by the weights, Eq. (3), the map gives those."""
+    with torch.no_grad():
+        far = ray_exit(rays_o, rays_d, model.geo.bound) + 0.01  # (R,)
+        t = torch.linspace(0, 1, n_strat, device=far.device)
+        z = jitter(far[:, None] * t, gen)  # (R, n_strat)
 
-    with torch.no_grad():  # where the map puts the surface guides the samples, not the loss
         x = rays_o[:, None] + z[..., None] * rays_d[:, None]  # (R, n_strat, 3)
         weights = sdf_to_weights(model.sdf(x.reshape(-1, 3)).view(z.shape), beta)
-    mids = 0.5 * (z[:, 1:] + z[:, :-1])  # (R, n_strat - 1), the bins' edges
-    z_surf = sample_pdf(mids, weights[:, 1:-1], n_surf, gen)  # (R, n_surf)
+        mids = 0.5 * (z[:, 1:] + z[:, :-1])  # (R, n_strat - 1), the bins' edges
+        z_surf = sample_pdf(mids, weights[:, 1:-1], n_surf, gen)  # (R, n_surf)
     return torch.cat([z, z_surf], -1).sort(-1).values  # (R, S)
 
 

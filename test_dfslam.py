@@ -1464,6 +1464,24 @@ def test_a_ray_without_depth_reaches_the_colour_term_alone_and_only_with_holes(s
     assert mapping.depth == tracking.depth
 
 
+def test_a_ray_without_depth_along_an_axis_leaves_the_window_poses_finite():
+    """Pixels at the principal point's row and column of identity cameras cast rays with a
+    direction component of 0, where ray_exit divides by 0. Their samples carry no gradient, as
+    the authors' do, so the window's poses stay finite (NaN while the exit depth carried one)."""
+    cfg = small_cfg(map_pixels=400)
+    K = (8.0, 8.0, 4.0, 4.0)
+    model = dfslam.SceneModel(cfg, [[-2, 2], [-2, 2], [-1, 3]])
+    colour = torch.rand(9, 9, 3, generator=torch.Generator().manual_seed(0))
+    depth = torch.full((9, 9), 1.5)
+    depth[4, :] = 0
+    depth[:, 4] = 0
+    frames = [dfslam.make_keyframe(colour, depth, torch.eye(4), 1000.0) for _ in range(2)]
+    poses, loss = dfslam.map_window(model, cfg, K, frames, torch.Generator().manual_seed(0),
+                                    iters=3, n_fixed=1)
+    assert torch.isfinite(poses).all()
+    assert math.isfinite(loss)
+
+
 def test_ray_exit_is_where_a_marched_ray_leaves_the_bound():
     """ray_exit against marching each ray in 0.1 mm steps until it leaves the box."""
     gen = torch.Generator().manual_seed(0)
