@@ -128,8 +128,8 @@ class Config:
     n_surf: int = 8  # authors (Replica): samples around the measured depth
     strat_far: float = 1.2  # authors: stratified samples end at 1.2 x measured depth
     surf_halfwidth: float = 1.5  # authors: surface samples span D +- 1.5 tr
-    detach_color_weights: bool = True  # authors' Replica: colour leaves geometry (TUM: False)
-    volume_rendering: bool = False  # ablation (paper Fig. 8): decode each sample, then composite
+    detach_color_weights: bool = True  # authors' Replica: colour leaves geometry (TUM, ScanNet: no)
+    volume_rendering: bool = False  # ablation (paper Fig. 8, Tables 6-8): decode samples, composite
     # -- losses (Sec. 3.3)
     track_weights: Losses = Losses(5.0, 0.1, 10.0, 5000.0, 50.0)  # authors' tracker (Replica)
     map_weights: Losses = Losses(5.0, 0.1, 5.0, 2000.0, 10.0)  # authors' mapper (Replica)
@@ -238,7 +238,8 @@ def se3_exp(xi):
 
 def orthonormalize(T):
     """T (..., 4, 4) with its rotation replaced by the nearest one, U V^T: float32 products of
-    poses drift off SO(3), compounding along a sequence (the authors re-normalise quaternions)."""
+    poses drift off SO(3), compounding along a sequence (the authors' quaternions are normalised
+    when made matrices)."""
     U, _, Vh = torch.linalg.svd(T[..., :3, :3])
     top = torch.cat([U @ Vh, T[..., :3, 3:]], -1)  # (..., 3, 4)
     return torch.cat([top, T[..., 3:, :]], -2)  # (..., 4, 4)
@@ -392,8 +393,8 @@ def dct_atoms(channels, reso):
     """The authors' basis init -> (1, C, R, R, R) over (D, H, W): `channels` of the p^3
     separable atoms, products of cos(n k pi / p) along each axis (mean-free for k > 0, unit
     norm). p = 2 up to 7 channels, so the one non-constant 1-D atom is cos(n pi / 2) = 1, 0, -1,
-    0, repeating every 4 cells. Distinct atoms give every channel a gradient at once; zeros
-    would give none."""
+    0, repeating every 4 cells. A zero basis would leave the coefficients without a gradient
+    until the basis moved; the atoms give both factors one from the first step."""
     p = int(channels ** (1 / 3) + 1)  # 1-D atoms per axis
     n = torch.arange(reso)
 
@@ -419,12 +420,12 @@ def dct_atoms(channels, reso):
 #
 # The paper does not describe this step: it is the authors' code, taken from Factor Fields (which
 # the paper cites, with TensoRF, as the inspiration for its dictionary factors). A basis level is
-# not stretched over the room; it is tiled. Level $l$ repeats every $p_l$ metres, and a point
+# not stretched over the room; it is tiled. Level $l$ repeats every $P_l$ metres, and a point
 # reads it at its position inside its tile, counted from $x_{min}$, the bound's lower corner (its
 # smallest x, y and z):
 #
 # $$
-# b^l(x) = B^l\left(\frac{(x - x_{min}) \;\mathrm{mod}\; p_l}{p_l}\right)
+# b^l(x) = B^l\left(\frac{(x - x_{min}) \;\mathrm{mod}\; P_l}{P_l}\right)
 # $$
 #
 # so the basis grids hold a dictionary of local patterns, reused in every tile, and what differs
@@ -432,12 +433,13 @@ def dct_atoms(channels, reso):
 # keeps the model's size fixed whatever the scene's (the paper's Fig. 7) is the budget; what
 # tiling buys is how fine its cells get for that budget. The periods are set from $M$, the
 # bound's largest extent: a larger bound makes every tile and every cell larger in proportion,
-# each level repeats the same number of times across it, and the finest geometry level keeps
+# each level repeats as many times across it whatever its size (the coarsest geometry level about
+# once: its period is a little more than $M$), and the finest geometry level keeps
 # about $M / 384$ metres a cell ($M / 768$ for appearance): 1 cm across a 3.8 m room, 10 cm across
 # a 40 m cube. At the authors' room0 bound ($M = 11.8$ m) that level is a grid of 99 nodes
-# repeating every $M \cdot 99 / 384 = 3.0$ m, cells of 3.1 cm; a dense 18-channel grid of such
-# cells over the same bound would hold $4.3 \cdot 10^8$ parameters, 81 times the geometry's
-# budget. The price of a fixed size is resolution, which falls as the scene grows.
+# repeating every $M \cdot 99 / 384 = 3.0$ m, cells of 3.1 cm; a dense 18-channel grid of
+# $M / 384$ cells over the same bound would hold $4.3 \cdot 10^8$ parameters, about 80 times the
+# geometry's budget. The price of a fixed size is resolution, which falls as the scene grows.
 
 
 # %%
@@ -599,7 +601,7 @@ class SceneModel(nn.Module):
 # samples sorted by depth.
 #
 # Where the weight gathers: not at the zero crossing, but in front of it. With $\beta = 10$ the
-# opacity is 0.07 at $s = 0.5$, 0.38 at $s = 0.3$, 0.70 at $s = 0.2$ and 0.99 at $s = 0$, so a
+# opacity is 0.065 at $s = 0.5$, 0.38 at $s = 0.3$, 0.70 at $s = 0.2$ and 0.99 at $s = 0$, so a
 # ray's transmittance is mostly spent while $s$ falls from 0.3 to 0.1, that is 0.6 to 1.8 cm
 # ($tr = 6$ cm) before the surface, and its weight peaks there (where exactly depends on the
 # samples' spacing). Eq. (4)'s depth inherits that bias. The losses then pull against each
@@ -648,14 +650,15 @@ def render_depth(weights, z_vals):
 # blends the samples' appearance features with the same weights and decodes once a ray, $N$ times
 # fewer runs of the colour decoder. The two agree only when $\mathrm{MLP}_a$ is linear and adds
 # nothing of its own: without its GELU, its output sigmoid and its first layer's bias, since with
-# $\sum_i w_i < 1$ volume rendering keeps only $\sum_i w_i$ of that bias and feature integration
-# all of it, a gap of $(1 - \sum_i w_i) W_2 b_1$ (a test shows both, on bias-free decoders). The
-# real decoder has all three, so they differ. The paper's Fig. 8 shows the integrated feature
-# rendering colour as well, 60 % faster (its Table 6 gives the ablation's reconstruction, Tables
-# 7-8 its tracking); `--volume-rendering true` runs the other. As in the authors' Replica
-# configs, the colour loss does not reach the weights by default ($w$ is detached in Eq. (5)), so
-# colour cannot bend the geometry; their TUM and ScanNet configs let it
-# (`weight_c_requires_grad: True`), and so do the scenes this repository's converters write.
+# $\sum_i w_i < 1$ volume rendering keeps only $\sum_i w_i$ of that bias and feature integration all
+# of it, a gap of $(1 - \sum_i w_i) W_2 b_1$ (a test shows both, on bias-free decoders). The real
+# decoder has all three, so they differ. The paper's Fig. 8 shows the integrated feature rendering
+# colour as well, 60 % faster (its Table 6 gives the ablation's reconstruction, Tables 7-8 its
+# tracking); `--volume-rendering true` runs the other. As in the authors' Replica configs, the
+# colour loss does not reach the weights by default ($w$ is detached in Eq. (5)), so colour cannot
+# bend the geometry (with separate grids: `--shared-grids true` lets it); their TUM and ScanNet
+# configs let it (`weight_c_requires_grad: True`), and so do the scenes this repository's converters
+# write.
 
 
 # %%
@@ -703,14 +706,16 @@ def composite(color_decoder, sdf, f_a, z_vals, *, beta, detach_color_weights,
 # %% [markdown]
 # ### Rays without depth
 #
-# Eq. (7) is a mean over all the rays $R$; only Eq. (8)-(10) need a measured depth. So mapping
-# draws its pixels over the whole image, with depth or without, as the authors' mapper does, and
-# samples a ray without depth as they do: `n_strat` depths evenly from the camera to where the
-# ray leaves the bound, jittered, then `n_surf` more drawn by the weights of Eq. (3) that the
-# map gives those (NeRF's hierarchical sampling), so that they gather where the map already holds
-# a surface. Such a ray reaches the colour term alone. Tracking draws its pixels among those with
-# depth, as the authors' tracker does. Two slips of the authors' sampler are not copied: it reads
-# those points' TSDF at coordinates normalised twice, and it inverts a CDF it never normalises.
+# Eq. (7) is a mean over all the rays $R$; only Eq. (8)-(10) need a measured depth. So mapping draws
+# its pixels over the whole image, with depth or without, as the authors' mapper does, and samples a
+# ray without depth as they do: `n_strat` depths evenly from the camera to where the ray leaves the
+# bound, jittered, then `n_surf` more drawn by the weights of Eq. (3) that the map gives those
+# (NeRF's hierarchical sampling), so that they gather where the map already holds a surface. Such a
+# ray reaches the colour term alone. Tracking draws its $R_t$ pixels among those with depth; the
+# authors' tracker draws them over the image and drops those without (the same rays, fewer of them).
+# A depth-less ray's samples carry no gradient, as theirs do not. Two slips of their sampler are not
+# copied: it reads those points' TSDF at coordinates normalised twice, and it inverts a CDF it never
+# normalises.
 
 
 # %%
@@ -747,7 +752,7 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen, holes=False):
     )
 
     no_depth = depth_m <= 0
-    if holes and no_depth.any():  # the host counts them: one wait a call
+    if holes and no_depth.any():  # the host counts them and indexes by them: 4 waits a call
         z_vals[no_depth] = sample_z_without_depth(
             model,
             rays_o[no_depth],
@@ -816,7 +821,7 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen, holes=False):
 # the rest.
 #
 # Units, for reading `Config`'s weights: Eq. (9)'s $(s - 1)^2$ has none (the paper's
-# $(s - tr)^2 / tr^2$), Eq. (10)'s residual is in metres, so its square is at most about
+# $(s - tr)^2 / tr^2$), Eq. (10)'s residual is in metres, so its square is of the order of
 # $tr^2 = 0.0036\,\mathrm{m}^2$. That is why $\lambda_{sdf} = 5000$ against $\lambda_{fs} = 10$: the
 # two weights are not comparable as numbers.
 
@@ -976,12 +981,13 @@ def untracked(bound, cfg, K, depth, T):
 
 # %% [markdown]
 # Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. Each of `track_iters`
-# iterations draws $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with
-# the tracking weights, and takes an Adam step; the pose kept is the one with the lowest loss
-# seen, not the last. The optimiser, its betas and its rates are the authors', but not its
-# variables: they move a quaternion and a world translation, this file the twist $\xi$ on the
-# right of the guess (the preliminaries), their quaternion rate read as radians. `slam` takes
-# the tracker as a parameter: any function called as `track` is (`data/lm_tracker.py` has ours).
+# iterations draws $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with the
+# tracking weights, and takes an Adam step; the pose kept is the one with the lowest loss seen, not
+# the last. The optimiser, its betas and its rates are the authors', but not its variables: they
+# move a quaternion and a world translation, this file the twist $\xi$ on the right of the guess
+# (the preliminaries), their quaternion rate doubled into radians (a unit quaternion moves by half
+# the angle). `slam` takes the tracker as a parameter: any function called as `track` is
+# (`data/lm_tracker.py` has ours).
 
 
 # %%
@@ -1054,20 +1060,23 @@ def track(model, cfg, K, colour, depth, T_init, gen, n=0):
 # %% [markdown]
 # ### Mapping: keyframes and the window
 #
-# Every $k = 4$th frame (and the last) is mapped and then kept as a keyframe. Its window holds
-# $|W|$ frames, as the paper has it: $|W| - 2$ co-visible earlier keyframes, the last keyframe,
-# and the current frame; $R_m = 4000$ rays are spread evenly over them. Which keyframes count as
-# co-visible is this file's reading: the $|W| - 2$ that see most of what the current frame sees,
-# ranked. The authors' code draws them at random instead: with its $|W| = 20$, up to 19 among
-# the keyframes that overlap the current frame at all (Replica's `'overlap'`) or among all of
-# them (TUM and ScanNet: `'global'`), plus the last two keyframes and the current frame. The
-# README lists this as a departure.
+# Every $k = 4$th frame (and the last) with any depth is mapped and then kept as a keyframe. Its
+# window holds at most $|W|$ frames, as the paper has it: $|W| - 2$ co-visible earlier keyframes,
+# the last keyframe, and the current frame; $R_m = 4000$ rays are spread evenly over them. Which
+# keyframes count as co-visible is this file's reading: the $|W| - 2$ that see most of what the
+# current frame sees, ranked. The authors' code draws them at random instead: with its $|W| = 20$,
+# up to 19 among the keyframes that overlap the current frame at all (Replica's `'overlap'`) or
+# among all of them (TUM and ScanNet: `'global'`), plus the last two keyframes and the current
+# frame. The README lists this as a departure.
 #
 # Why rank by co-visibility and not take the latest keyframes: mapping must correct the map where
 # the current frame looks, and the frames that pin those surfaces are the ones that saw them,
 # which after the camera comes back may be old. The latest keyframes would re-fit what was just
-# fitted. Co-visibility is measured as the authors do: points along 50 of the current frame's rays,
-# over $[0.8\,D, D + 0.5$ m$]$, and for each keyframe the share of them inside its image.
+# fitted. Co-visibility is measured much as the authors do: points along 50 of the current frame's
+# rays with depth, over $[0.8\,D, D + 0.5$ m$]$, and for each keyframe the share of them inside
+# its image; the keyframes are projected at their refined poses (the authors' at their tracked
+# ones), and the 50 are drawn among the pixels with depth (theirs: drawn, then kept if they have
+# depth).
 
 
 # %%
@@ -1658,7 +1667,7 @@ STEPS_HEADER = "# frame track_loss track_ms map_loss map_ms dist_cm\n"
 
 # %%
 def loop_operations(device):
-    """The operations the loop needs that a backend may lack, each run once on tiny tensors on
+    """The operations of the loop a backend most likely lacks, each run once on tiny tensors on
     `device` -> the name of the first that fails, or "" when all run."""
     grid = torch.rand(1, 2, 3, 3, 3, device=device, requires_grad=True)
     t = torch.rand(5, 3, device=device)
