@@ -19,7 +19,6 @@ import os
 import re
 import shutil
 import sys
-import time
 import types
 import warnings
 
@@ -322,6 +321,27 @@ def test_se3_exp_matches_closed_form_and_passes_gradcheck():
     assert torch.autograd.gradcheck(moved, (xi,))
 
 
+@pytest.mark.parametrize("theta", [1.0, 2.0, 3.0])
+def test_se3_exp_is_the_matrix_exponential_well_above_its_series_threshold(theta):
+    """Far above 0.5 rad, where the closed forms take over from the series: exp of
+    the 4 x 4 hat matrix, by torch.linalg.matrix_exp in float64, for random axes and
+    translations (a series kept past its threshold is off by ~1e-3 at 3 rad)."""
+    g = torch.Generator().manual_seed(int(10 * theta))
+    axes = torch.nn.functional.normalize(torch.randn(5, 3, generator=g, dtype=torch.float64),
+                                         dim=-1)
+    rho = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    xi = torch.cat([rho, theta * axes], -1)  # (5, 6)
+    twist = torch.zeros(5, 4, 4, dtype=torch.float64)
+    for k in range(5):  # the hat matrix written out, not the code's hat
+        x, y, z, a, b, c = xi[k].tolist()
+        twist[k] = torch.tensor([[0, -c, b, x],
+                                 [c, 0, -a, y],
+                                 [-b, a, 0, z],
+                                 [0, 0, 0, 0]], dtype=torch.float64)
+    torch.testing.assert_close(dfslam.se3_exp(xi), torch.linalg.matrix_exp(twist),
+                               atol=1e-12, rtol=0)
+
+
 def pose_step(T, rng):
     """One frame's pose update as the loop makes it: T exp(xi) for a small random xi, in float32."""
     xi = torch.tensor(rng.normal(size=6) * 0.01, dtype=torch.float32)  # ~1 cm, ~0.6 degrees
@@ -448,6 +468,25 @@ def test_stratified_samples_reach_strat_far_times_the_depth(far):
     assert reach.max() > far - 0.005
 
 
+def test_jitter_draws_each_sample_on_its_own_within_its_interval():
+    """Each sample's place in its interval (between its neighbours' midpoints, the ends' half
+    intervals) is its own draw: the fractions differ along a ray, are uncorrelated from one
+    sample to the next over 4000 rays and uniform; not one shift for the whole ray."""
+    z = torch.tensor([0.0, 0.3, 0.5, 1.0, 1.1, 2.0]).expand(4000, 6)  # uneven on purpose
+    mids = (z[:, 1:] + z[:, :-1]) / 2
+    lo = torch.cat([z[:, :1], mids], -1)
+    hi = torch.cat([mids, z[:, -1:]], -1)
+    jittered = dfslam.jitter(z, torch.Generator().manual_seed(0))
+    assert (jittered >= lo).all() and (jittered <= hi).all()
+
+    frac = (jittered - lo) / (hi - lo)  # (4000, 6), each in [0, 1]
+    assert (frac.std(-1) > 1e-3).all()  # every ray's own, not one shift
+    neighbours = torch.corrcoef(torch.stack([frac[:, :-1].flatten(), frac[:, 1:].flatten()]))
+    assert abs(neighbours[0, 1]) < 0.05
+    assert abs(frac.mean() - 0.5) < 0.01
+    assert abs(frac.var() - 1 / 12) < 0.005  # uniform's variance
+
+
 # ---- Sec. 3.1: dictionary factor grids -------------------------------------------------------
 @pytest.mark.parametrize("align_corners", [True, False])
 def test_lookup_matches_the_hand_written_eight_corner_one(align_corners):
@@ -492,6 +531,35 @@ def test_dct_atoms_beyond_the_first_are_mean_free_unit_and_distinct():
     torch.testing.assert_close(flat[1:].mean(1), torch.zeros(6), atol=1e-7, rtol=0)
     gram = flat @ flat.T
     assert (gram - torch.eye(7)).abs().max() < 1e-5  # orthonormal: distinct directions
+
+
+def slow_cosine_atom(k, reso):
+    """3-D atom k = a 4 + b 2 + c of the 8 at p = 2 cosines an axis, frequencies a, b, c along
+    (D, H, W), node by node: the 1-D atoms are the constant and cos(n pi / 2), its mean
+    removed; unit L2 norm."""
+    wave = [math.cos(n * math.pi / 2) for n in range(reso)]
+    mean = sum(wave) / reso
+    atoms_1d = [[1.0] * reso, [w - mean for w in wave]]
+    along_d = atoms_1d[k // 4]
+    along_h = atoms_1d[k // 2 % 2]
+    along_w = atoms_1d[k % 2]
+    atom = torch.zeros(reso, reso, reso, dtype=torch.float64)
+    for i in range(reso):
+        for j in range(reso):
+            for m in range(reso):
+                atom[i, j, m] = along_d[i] * along_h[j] * along_w[m]
+    return atom / math.sqrt((atom ** 2).sum())
+
+
+@pytest.mark.parametrize("channels,picks", [(4, [0, 2, 4, 6]), (2, [0, 4])])
+@pytest.mark.parametrize("reso", [8, 10])
+def test_4_or_2_channel_atoms_are_cosine_atoms_0_2_4_6_or_0_4_none_varying_along_w(
+        channels, picks, reso):
+    atoms = dfslam.dct_atoms(channels, reso)[0]  # (C, D, H, W)
+    assert atoms.shape == (channels, reso, reso, reso)
+    for atom, k in zip(atoms, picks):
+        torch.testing.assert_close(atom.double(), slow_cosine_atom(k, reso), atol=1e-6, rtol=0)
+    assert (atoms == atoms[..., :1]).all()  # constant along W, grid_sample's x
 
 
 def test_feature_is_basis_times_coefficient_and_sdf_is_eq1():
@@ -1537,6 +1605,60 @@ def test_a_ray_without_depth_is_sampled_to_the_bounds_exit_and_around_the_mapped
     assert (near_plane >= cfg.n_surf + 1).all()
 
 
+def test_a_ray_without_depths_even_depths_are_jittered_so_two_draws_differ():
+    """The n_strat depths from the camera to the exit (n_surf = 0, so they are all there is):
+    two draws of the same ray differ at every sample, none sits on the even grid, and each
+    stays between its grid neighbours' midpoints."""
+    def free_space(x):
+        return torch.ones(len(x))
+    model = types.SimpleNamespace(geo=types.SimpleNamespace(bound=torch.tensor(
+        [[-1.0, 1.0], [-1.0, 1.0], [-1.0, 4.0]])), sdf=free_space)
+    rays_o = torch.zeros(1, 3)
+    rays_d = torch.tensor([[0.0, 0.0, 1.0]])
+    gen = torch.Generator().manual_seed(0)
+
+    def draw():
+        return dfslam.sample_z_without_depth(model, rays_o, rays_d, n_strat=9, n_surf=0,
+                                             beta=10.0, gen=gen)[0]
+    first = draw()
+    second = draw()
+    even = torch.linspace(0, 4.01, 9)  # to 1 cm past the exit at z = 4
+    assert (first != second).all()
+    assert (first != even).all()
+    mids = (even[1:] + even[:-1]) / 2
+    for z in (first, second):
+        assert (z[1:] >= mids - 1e-6).all() and (z[:-1] <= mids + 1e-6).all()
+
+
+def test_in_mapping_a_ray_whose_depth_is_0_is_sampled_from_the_camera_to_the_bounds_exit(spy):
+    """map_window's rays of pixels whose measured depth is 0 (half the image) reach from the
+    camera to where each leaves the bound (+ 1 cm), spread over it: not sample_z's nodes
+    around a depth of 0, within 9 cm of the camera."""
+    cfg = small_cfg(map_pixels=200)
+    K = (8.0, 8.0, 4.5, 4.5)
+    bound = torch.tensor([[-2.0, 2.0], [-2.0, 2.0], [-1.0, 3.0]])
+    model = dfslam.SceneModel(cfg, bound.tolist())
+    depth = torch.full((10, 10), 1.5)
+    depth[:, :5] = 0
+    colour = torch.zeros(10, 10, 3)
+    frame = dfslam.make_keyframe(colour, depth, torch.eye(4), 1000.0)
+    pixels = spy("render_pixels")
+    rendered = spy("render_rays")
+    dfslam.map_window(model, cfg, K, [frame], torch.Generator().manual_seed(0), iters=2,
+                      n_fixed=1)
+    assert len(pixels) == len(rendered) == 2
+    for call, render in zip(pixels, rendered):
+        holes = call["depth_m"] == 0
+        assert 50 < holes.sum() < 150
+        z = render["z_vals"][holes]  # (R, S)
+        exit_depth = dfslam.ray_exit(call["rays_o"][holes], call["rays_d"][holes], bound)
+        assert (z.min(-1).values >= 0).all()
+        assert (z.max(-1).values <= exit_depth + 0.01 + 1e-5).all()
+        assert (z.max(-1).values > 0.8 * exit_depth).all()  # out to the exit, 3 m ahead
+        spread = (z > 0.25 * exit_depth[:, None]).sum(-1)  # the strata past a quarter of it
+        assert (spread >= cfg.n_strat // 2).all()  # not bunched at the camera
+
+
 # ---- The SLAM loop (paper Sec. 3.3) ----------------------------------------------------------
 def boundless_map():
     """What slam reads of a map whose tracking and mapping a test replaces: a bound that holds
@@ -1842,41 +1964,49 @@ def test_the_benchmark_prints_each_hot_path_step_side_by_side(capsys):
     assert re.search(r"peak memory .* \d+\.\d\d GiB", out)
 
 
-def test_the_benchmark_on_cuda_without_cuda_exits_2_saying_so(capsys):
+@pytest.mark.parametrize("device", ["cuda", "cuda:1"])
+def test_the_benchmark_on_cuda_without_cuda_exits_2_saying_so(capsys, device):
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
     benchmark = data_script("benchmark")
     with pytest.raises(SystemExit) as e:
-        benchmark.main(["--scene", TINY, "--device", "cuda"])
+        benchmark.main(["--scene", TINY, "--device", device])
     assert e.value.code == 2
     assert "--device cuda: no CUDA here" in capsys.readouterr().err
 
 
 def test_the_benchmark_reports_ms_a_step_and_the_ratio_of_copy_0_to_the_last(monkeypatch,
                                                                             capsys):
-    """Two copies of known speed, each step a call of 2 that sleeps 20 and 40 ms: 10 and 20 ms
-    a step (not a call), and the ratio printed is copy 0's over the last, 0.5."""
+    """Two copies of known speed, each step a call of 2 that takes 20 and 40 ms of a fake
+    clock (a real one, on a loaded machine, is no test of the arithmetic): 10 and 20 ms a
+    step (not a call), over 3 rounds, and the ratio printed is copy 0's over the last, 0.5."""
     benchmark = data_script("benchmark")
+    now = [0.0]  # the fake clock's time (s)
 
-    def sleeping(seconds):
+    def clock():
+        return now[0]
+
+    def taking(seconds):
         def step():
-            time.sleep(seconds)
+            now[0] += seconds
         return step
 
     def hot_path(df, args):
         call = 0.02 * (1 + df)  # copy 0: 20 ms a call, copy 1: 40 ms
         names = ["start", "start + one step", "tracking", "adam", "mapping", "frame 0"]
-        return {name: (sleeping(call), 2) for name in names}
+        steps = {name: (taking(call), 2) for name in names}
+        steps["start + one step"] = (taking(2 * call), 2)  # the step: as long as the start
+        return steps
     copies = iter([0, 1])
     monkeypatch.setattr(benchmark, "load_code", lambda path, name: next(copies))
     monkeypatch.setattr(benchmark, "hot_path", hot_path)
-    benchmark.main(["--code", "a", "b", "--repeats", "1"])
-    line = next(line for line in capsys.readouterr().out.splitlines()
-                if line.startswith("tracking"))
-    numbers = [float(n) for n in re.findall(r"\d+\.\d+", line)]
-    assert numbers[0] == pytest.approx(10, abs=3)  # copy 0's median, ms a step
-    assert numbers[2] == pytest.approx(20, abs=3)  # copy 1's
-    assert line.endswith("x0.50") or line.endswith("x0.49") or line.endswith("x0.51")
+    benchmark.main(["--code", "a", "b", "--repeats", "3"], clock=clock)
+    lines = capsys.readouterr().out.splitlines()
+    for row in ("tracking", "LM one step (the difference)"):
+        line = next(line for line in lines if line.startswith(row))
+        numbers = [float(n) for n in re.findall(r"\d+\.\d+", line.removeprefix(row))]
+        assert numbers[:4] == pytest.approx([10, 10, 20, 20])  # median (fastest), ms a step
+        assert line.endswith("x0.50")
 
 
 def test_a_cpu_run_uses_the_stacked_lookup_and_the_model_the_paper_lookup(spy, tmp_path):
@@ -3420,6 +3550,32 @@ def test_the_lm_command_exits_2_with_one_line_naming_bad_input(tmp_path, capsys,
     assert not (tmp_path / "o" / "config.json").exists()
 
 
+@pytest.mark.parametrize("flag,in_scene", [
+    (["0.001", "0.002"], None),
+    (["0.001", "0.002", "0.4", "1"], None),
+    (None, [0.001, 0.002]),
+    (None, 0.001),
+    (None, "0.001 0.002 0.4"),
+    (None, [0.001, "0.002", 0.4]),
+])
+def test_a_depth_noise_not_three_numbers_exits_2_with_one_line_and_writes_nothing(
+        tmp_path, capsys, flag, in_scene):
+    """From --depth-noise or from scene.json's tools: two numbers, four, one, a string, a list
+    holding a string. One line naming it, and no output folder."""
+    scene = TINY
+    if in_scene is not None:
+        tools = {"lm_tracker": {"depth_noise": in_scene}}
+        scene = str(copy_tiny(tmp_path / "s", 3, tiny_meta(tools=tools)))
+    args = ["--scene", scene, "--out", str(tmp_path / "o")]
+    if flag is not None:
+        args += ["--depth-noise", *flag]
+    assert lm_tracker.main(args) == 2
+    err = capsys.readouterr().err
+    assert "depth_noise is three numbers a b c" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "o").exists()
+
+
 # ---- data/blend.py: a trajectory from the refined keyframes (ours) ---------------------------
 def random_poses(rng, n):
     """n random rigid motions (n, 4, 4), numpy."""
@@ -3722,7 +3878,8 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
     ids = [0, 1]
     est = scene.poses[ids]
     model = torch.nn.Linear(1, 1)  # only its device is read
-    metrics, pictures = reconstruct.rerender_views(model, cfg, ev, scene, ids, est, shown={1})
+    metrics, pictures = reconstruct.rerender_views(model, cfg, ev, scene, ids, est, [0, 1],
+                                                   shown={1})
     assert metrics["psnr_db"] == pytest.approx(20.0, abs=1e-4)
     assert metrics["depth_l1_cm"] == pytest.approx(2.0, abs=1e-4)
     assert list(pictures) == [1]  # the images of the view shown: input, rendering
@@ -3732,11 +3889,10 @@ def test_psnr_is_minus_10_log10_of_the_mse_of_colours_in_0_1_and_depth_l1_in_cm(
     assert [len(c["u"]) for c in rendered] == [500]  # view 0, not shown: 500 pixels
     assert [c["chunk"] for c in rendered + whole] == [99, 99]  # render_chunk rays a batch
 
-    # Every eval_every-th view from the first on, each at its own estimated pose.
+    # The views asked for (positions in ids), each at its own estimated pose.
     rendered.clear()
     ids = [0, 2, 4, 6, 8]
-    every_2nd = dataclasses.replace(ev, eval_every=2)
-    reconstruct.rerender_views(model, cfg, every_2nd, scene, ids, scene.poses[ids])
+    reconstruct.rerender_views(model, cfg, ev, scene, ids, scene.poses[ids], [0, 2, 4])
     poses = [c["c2w"].double().numpy() for c in rendered]
     np.testing.assert_allclose(poses, scene.poses[[0, 4, 8]], atol=1e-6)
 
@@ -4457,6 +4613,149 @@ def test_evaluate_scores_the_ground_truth_mesh_against_itself_and_adds_to_metric
         assert key in row
 
 
+def slow_ray_depths(verts, faces, K, H, W):
+    """Each pixel centre's ray (camera at the origin, looking along +z) against every triangle
+    (Moller-Trumbore): the nearest hit's depth and face, 0 and -1 where none."""
+    fx, fy, cx, cy = K
+    depth = np.zeros((H, W))
+    face = np.full((H, W), -1)
+    for v in range(H):
+        for u in range(W):
+            d = np.array([(u - cx) / fx, (v - cy) / fy, 1.0])  # d_z = 1: t is the depth
+            for k, (a, b, c) in enumerate(verts[faces]):
+                e1, e2 = b - a, c - a
+                p = np.cross(d, e2)
+                det = e1 @ p
+                if abs(det) < 1e-12:
+                    continue
+                s = -a
+                q = np.cross(s, e1)
+                b1, b2, t = (s @ p) / det, (d @ q) / det, (e2 @ q) / det
+                if b1 >= 0 and b2 >= 0 and b1 + b2 <= 1 and t > 0 and (face[v, u] < 0 or t < depth[v, u]):
+                    depth[v, u], face[v, u] = t, k
+    return depth, face
+
+
+def test_the_meshes_z_buffer_matches_a_slow_ray_triangle_intersection():
+    """evaluate.rasterize (Table 1's depth L1 renders both meshes with it) against rays cast one
+    by one through each pixel centre: 30 random overlapping triangles, 26 x 20 pixels."""
+    rng = np.random.default_rng(0)
+    centres = rng.uniform([-1, -1, 2], [1, 1, 5], (30, 1, 3))
+    verts = (centres + rng.normal(0, 0.4, (30, 3, 3))).reshape(-1, 3)
+    faces = np.arange(90).reshape(30, 3)
+    K = (20.0, 22.0, 12.3, 9.6)
+    depth, face = evaluate.rasterize(verts, faces, np.eye(4), K, 20, 26)
+    slow_depth, slow_face = slow_ray_depths(verts, faces, K, 20, 26)
+    assert 0.1 < (slow_face >= 0).mean() < 0.9  # some pixels hit, some not
+    np.testing.assert_allclose(depth, slow_depth, atol=1e-9)
+    assert (face == slow_face).all()
+
+    # The same mesh seen from a moved camera: the world points come back to the camera's.
+    c2w = evaluate.look_along(np.array([0.3, -0.2, 0.5]), np.array([0.1, 0.2, 1.0]))
+    moved = (verts - c2w[:3, 3]) @ c2w[:3, :3]  # the camera's coordinates
+    np.testing.assert_allclose(evaluate.rasterize(verts, faces, c2w, K, 20, 26)[0],
+                               slow_ray_depths(moved, faces, K, 20, 26)[0], atol=1e-9)
+
+
+def test_table_1s_depth_l1_is_the_mean_over_observed_views_of_every_pixels_error(tmp_path):
+    """mesh_depth_l1: a mesh against itself scores 0; against no mesh at all, the mean
+    ground-truth depth of the same views (a pixel without surface counts as depth 0, the
+    authors' open3d buffers); a view is kept only if its centre lies in observed free space
+    and every pixel of it shows a face culling keeps."""
+    scene = copy_tiny(tmp_path / "scene", 3)
+    shutil.copy(os.path.join(TINY, "mesh_gt.ply"), scene / "mesh_gt.ply")
+    run = reconstruct.open_scene(str(fake_run(tmp_path, scene)))
+    gt, _ = evaluate.ground_truth(run)
+    ev = reconstruct.EvalConfig(depth_views=4, depth_view_size=16, depth_view_focal=10,
+                                depth_view_tries=400)
+    same, kept, drawn = evaluate.mesh_depth_l1(gt.full, gt.full, gt.seen, gt.views,
+                                               run.scene.K, ev, 0)
+    assert same == 0 and kept == 4 and drawn > 4  # some drawn views were rejected
+    empty = (np.zeros((0, 3)), np.zeros((0, 3), int))
+    none, _, _ = evaluate.mesh_depth_l1(empty, gt.full, gt.seen, gt.views, run.scene.K, ev, 0)
+
+    # The same 4 views again, by the same seed: their ground-truth depth, by hand.
+    rng = np.random.default_rng(0)
+    K = (10, 10, 7.5, 7.5)
+    lo, hi = gt.full[0].min(0), gt.full[0].max(0)
+    means = []
+    while len(means) < 4:
+        origin, direction = rng.uniform(lo, hi), rng.normal(size=3)
+        if not evaluate.in_observed_space(origin, gt.views, run.scene.K):
+            continue
+        d, shown = evaluate.rasterize(*gt.full, evaluate.look_along(origin, direction), K, 16, 16)
+        if (shown >= 0).all() and gt.seen[shown].all():
+            means.append(d.mean())
+    assert none == pytest.approx(100 * np.mean(means))
+    assert none > 1  # cm: every kept view shows surface
+
+    # A view from inside space no input frame saw empty is rejected; so is one showing an
+    # unseen face.
+    assert not evaluate.in_observed_space(np.array([0.0, 0.0, 1e3]), gt.views, run.scene.K)
+    few = dataclasses.replace(ev, depth_view_tries=1)
+    with pytest.raises(dfslam.InputError, match="observed by the input frames"):
+        evaluate.mesh_depth_l1(gt.full, gt.full, np.zeros_like(gt.seen), gt.views,
+                               run.scene.K, few, 0)
+
+
+def test_evaluate_scores_another_systems_tum_trajectory_and_ply_as_it_scores_a_run(tmp_path):
+    """data/evaluate.py --scene --traj --mesh: a trajectory and a mesh from another folder
+    (the ground truth 1 cm off along x and the culled ground-truth mesh) get the ATE that
+    dfslam.ate gives them and the mesh scores of a run with that mesh.ply."""
+    scene = copy_tiny(tmp_path / "scene", 3)
+    shutil.copy(os.path.join(TINY, "mesh_gt.ply"), scene / "mesh_gt.ply")
+    run_dir = fake_run(tmp_path, scene)
+    other = tmp_path / "another_system"
+    other.mkdir()
+    shutil.copy(run_dir / "mesh.ply", other / "final.ply")
+    poses = dfslam.read_poses(os.path.join(TINY, "traj.txt"), 3)
+    moved = poses.copy()
+    moved[1, 0, 3] += 0.01
+    lines = ["# t tx ty tz qx qy qz qw"] + [dfslam.tum_line(n, p) for n, p in enumerate(moved)]
+    (other / "traj.txt").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "scored"
+    code = evaluate.main(["--scene", str(scene), "--traj", str(other / "traj.txt"),
+                          "--mesh", str(other / "final.ply"), "--out", str(out),
+                          "--depth-views", "2", "--depth-view-size", "12",
+                          "--depth-view-focal", "8", "--depth-view-tries", "400"])
+    assert code == 0
+    metrics = json.load(open(out / "metrics.json"))
+    assert metrics["ate_rmse_cm"] == pytest.approx(
+        dfslam.ate(moved[:, :3, 3], poses[:, :3, 3])["ate_rmse_cm"], abs=1e-4)
+    assert metrics["ate_rmse_cm"] > 0.2
+    # Its mesh culled by the input views at its own poses, as a run's, then scored the same way.
+    run = reconstruct.open_scene(str(run_dir))
+    gt, _ = evaluate.ground_truth(run)
+    verts, faces, _ = reconstruct.read_ply(other / "final.ply")
+    views = reconstruct.input_views(run.scene, run.ids, moved)
+    used, kept = reconstruct.cull_unseen(verts, faces, views, run.scene.K, run.cfg.tr)
+    culled = reconstruct.read_ply(out / "mesh.ply")
+    np.testing.assert_allclose(culled[0], verts[used], atol=1e-6)
+    assert (culled[1] == kept).all()
+    expected = evaluate.mesh_metrics((verts[used], kept), gt.mesh, run.ev.mesh_samples, 0, 0.05)
+    assert {k: metrics[k] for k in expected} == pytest.approx(expected)
+    assert metrics["acc_cm"] < 1
+    assert metrics["mesh_depth_views"] == 2
+    assert np.loadtxt(out / "traj_est.txt").shape == (3, 8)
+
+    # A trajectory without a single frame of the scene's is bad input, named.
+    (other / "far.txt").write_text("100 0 0 0 0 0 0 1\n")
+    with pytest.raises(dfslam.InputError, match="far.txt: no pose at any"):
+        evaluate.evaluate_files(str(scene), str(other / "far.txt"), None, str(out), {})
+
+
+def test_the_views_re_rendered_are_those_the_run_did_not_map(tmp_path):
+    """held_out_views: every eval_every-th of the frames that are not map.pt's keyframes."""
+    scene = copy_tiny(tmp_path / "scene", 3)
+    run_dir = fake_run(tmp_path, scene, mesh=False)
+    torch.save({"keyframe_ids": torch.tensor([0, 4, 8])}, run_dir / "map.pt")
+    run = reconstruct.open_scene(str(run_dir))._replace(ids=list(range(10)))
+    every_2nd = dataclasses.replace(run.ev, eval_every=2)
+    assert reconstruct.held_out_views(str(run_dir), run._replace(ev=every_2nd)) == [1, 3, 6, 9]
+    assert reconstruct.held_out_views(str(run_dir), run._replace(
+        ev=dataclasses.replace(run.ev, eval_every=1))) == [1, 2, 3, 5, 6, 7, 9]
+
+
 def test_a_scene_without_a_ground_truth_mesh_or_poses_is_not_scored_and_says_why(tmp_path):
     """A real recording has no mesh_gt.ply: the mesh is not scored, and the reason is given;
     a mesh asked for with --gt-mesh where no pose can cull it is bad input."""
@@ -4534,6 +4833,39 @@ def test_the_scenes_tools_set_the_evaluation_and_a_flag_overrides_them(tmp_path)
         reconstruct.open_scene(run_dir)
     with pytest.raises(SystemExit):
         dfslam.build_parser().parse_args(["--scene", TINY, "--mesh-voxel", "0.05"])
+
+
+def test_reconstructs_own_flags_change_its_mesh_voxel_and_views_over_scene_jsons(spy, tmp_path):
+    """data/reconstruct.py's command on a run of 3 frames whose scene.json says 2 cm voxels,
+    every 3rd view: it meshes at 2 cm and re-renders frame 0; with --mesh-voxel 0.05
+    --eval-every 2, at 5 cm and frames 0 and 2. (Its map, marching cubes and rendering
+    replaced: no surface, a grey image 1 cm off; the map.pt a small model's, no keyframe.)"""
+    tools = {"evaluate": {"mesh_voxel": 0.02, "eval_every": 3}}
+    scene = copy_tiny(tmp_path / "scene", 3, tiny_meta(tools=tools))
+    run_dir = str(fake_run(tmp_path, scene, mesh=False))
+    poses = dfslam.read_poses(os.path.join(TINY, "traj.txt"), 3)
+    cfg = dataclasses.replace(small_cfg(), device="cpu")
+    model = dfslam.SceneModel(cfg, dfslam.load_scene(str(scene)).bound)
+    dfslam.save_map(os.path.join(run_dir, "map.pt"), cfg, dfslam.Run({}, model, poses, {}))
+
+    def no_surface(model, bound, voxel, chunk):
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+
+    def grey(model, cfg, K, c2w, depth, v, u, gen, chunk):
+        return torch.full((len(u), 3), 0.5), depth[v, u] + 0.01
+    meshes = spy("extract_mesh", no_surface, module=reconstruct)
+    views = spy("render_at", grey, module=reconstruct)
+
+    assert reconstruct.main([run_dir]) == 0
+    assert [c["voxel"] for c in meshes] == [0.02]
+    assert len(views) == 1
+    assert reconstruct.main([run_dir, "--mesh-voxel", "0.05", "--eval-every", "2"]) == 0
+    assert [c["voxel"] for c in meshes] == [0.02, 0.05]
+    assert len(views) == 1 + 2
+    for call, n in zip(views, [0, 0, 2]):
+        torch.testing.assert_close(call["c2w"], torch.tensor(poses[n]).float())
+    metrics = json.load(open(os.path.join(run_dir, "metrics.json")))
+    assert metrics["depth_l1_cm"] == pytest.approx(1, rel=1e-4)
 
 
 def test_each_tool_of_a_runs_folder_takes_a_flag_for_each_evaluation_setting(capsys):

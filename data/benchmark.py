@@ -122,7 +122,9 @@ def hot_path(df, args):
     }
 
 
-def main(argv=None):
+def main(argv=None, clock=time.perf_counter):
+    """The command line (argv: its words, None for sys.argv's); clock() in seconds times each
+    step (a test gives a fake one: a loaded machine's timings are no test of the arithmetic)."""
     here = os.path.dirname(os.path.abspath(__file__))
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="data/room0_synth")
@@ -145,11 +147,11 @@ def main(argv=None):
         """ms a count of fn(), the GPU's queue drained before and after."""
         if cuda:
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
         if cuda:
             torch.cuda.synchronize()
-        return 1e3 * (time.perf_counter() - t0) / count
+        return 1e3 * (clock() - t0) / count
 
     codes = [hot_path(load_code(path, f"dfslam_{k}"), args) for k, path in enumerate(args.code)]
     times = [{name: [] for name in fns} for fns in codes]

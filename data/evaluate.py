@@ -25,17 +25,22 @@ Without a ground-truth mesh (a real recording) the mesh scores are skipped and i
 Bad input (no run there, a run without its map, a mesh it cannot read) exits 2 with one line
 naming the file. Needs dfslam.py (one folder up), scipy and matplotlib.
 """
+import dataclasses
 import os
 import sys
+from typing import NamedTuple
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
 import blend  # noqa: E402  (beside this file)
 import figures  # noqa: E402  (beside this file)
 import reconstruct  # noqa: E402  (beside this file)
+from scene_layout import progress  # noqa: E402  (beside this file)
 
 need = dfslam.need
 
@@ -69,10 +74,20 @@ def mesh_metrics(rec, gt, n, seed, threshold):
     }
 
 
+class GroundTruth(NamedTuple):
+    """The ground truth a run is scored against: its mesh culled by the input views (verts,
+    faces), the whole mesh, which of its faces culling keeps (F,), and the input views (c2w
+    (4, 4), depth (H, W)) at their ground-truth poses."""
+    mesh: tuple
+    full: tuple
+    seen: np.ndarray
+    views: list
+
+
 def ground_truth(run, gt_mesh=None):
-    """The ground-truth mesh (verts, faces) of a run (reconstruct.RunScene), culled by the
-    run's input views at their ground-truth poses, and "" -> or (None, why) when the scene has
-    none. A mesh given as gt_mesh must be scored: without the poses to cull it, bad input."""
+    """The ground truth (GroundTruth) of a run (reconstruct.RunScene) and "" -> or (None, why)
+    when the scene has none. A mesh given as gt_mesh must be scored: without the poses to cull
+    it, bad input."""
     scene = run.scene
     name = run.metrics["scene"]
     path = gt_mesh or scene.gt_mesh
@@ -88,28 +103,180 @@ def ground_truth(run, gt_mesh=None):
          "traj.txt), so the ground-truth mesh cannot be culled by its views")
 
     verts, faces, _ = reconstruct.read_ply(path)
-    views = reconstruct.input_views(scene, run.ids, gt_poses)
-    used, faces = reconstruct.cull_unseen(verts, faces, views, scene.K, run.cfg.tr)
-    return (verts[used], faces), ""
+    views = list(reconstruct.input_views(scene, run.ids, gt_poses))
+    seen = reconstruct.seen_vertices(verts, views, scene.K, run.cfg.tr)[faces].any(1)  # (F,)
+    used, kept = np.unique(faces[seen], return_inverse=True)
+    culled = (verts[used], kept.reshape(-1, 3))
+    return GroundTruth(culled, (verts, faces), seen, views), ""
 
 
-def mesh_scores(run_dir, run, gt):
-    """Accuracy, completion and completion ratio of the run's mesh.ply against the culled
-    ground truth gt (verts, faces) -> a dict."""
-    path = os.path.join(run_dir, "mesh.ply")
+def mesh_scores(run_dir, run, gt, mesh=None):
+    """Accuracy, completion and completion ratio of the run's mesh.ply (or `mesh`, a path) against
+    the culled ground truth gt (GroundTruth) -> a dict."""
+    path = mesh or os.path.join(run_dir, "mesh.ply")
     rec_verts, rec_faces, _ = reconstruct.read_ply(path)
     need(len(rec_faces), f"{path}: no faces (the map holds no surface)")
-    return mesh_metrics((rec_verts, rec_faces), gt, run.ev.mesh_samples, run.cfg.seed,
+    return mesh_metrics((rec_verts, rec_faces), gt.mesh, run.ev.mesh_samples, run.cfg.seed,
                         run.ev.comp_threshold)
 
 
+# %% [markdown]
+# ## Depth L1 as the paper's Table 1
+#
+# The paper's depth L1 (after ESLAM) renders the depth of the reconstructed and of the
+# ground-truth mesh from synthetic views and takes the mean absolute difference over every pixel,
+# a pixel where a mesh shows nothing counting as depth 0 (the authors' `calc_2d_metric`, which
+# renders with open3d's visualiser: a display). Here a z-buffer of our own renders both meshes on
+# the CPU. Views: the centre drawn uniformly in the ground-truth mesh's box, a direction uniformly
+# on the sphere, `depth_view_size` pixels square at focal `depth_view_focal` (the authors' 500 and
+# 300); a view is kept only if the input frames observed it: its centre lies in space an input
+# frame saw as empty (in front of a measured depth), and every pixel of it shows a ground-truth
+# face that culling keeps (the authors reject a view into which any unseen point projects).
+
+
+# %%
+def rasterize(verts, faces, c2w, K, H, W, near=1e-3, chunk=1 << 22):
+    """Depth (H, W) of a triangle mesh, verts (V, 3) faces (F, 3), seen from c2w (4, 4) through
+    K = (fx, fy, cx, cy): at each pixel centre the nearest surface's depth along the optical
+    axis (0 where none), and the face shown there (-1 where none). A z-buffer: every face is
+    projected, the pixels inside it get its depth, perspective-correct (1 / z is affine in the
+    image), and each pixel keeps the nearest. Faces reaching within `near` of the camera plane
+    are left out (no clipping)."""
+    fx, fy, cx, cy = K
+    if not len(faces):
+        return np.zeros((H, W)), np.full((H, W), -1)
+    p = (torch.as_tensor(verts, dtype=torch.float64) - torch.as_tensor(c2w[:3, 3])) @ \
+        torch.as_tensor(c2w[:3, :3])  # camera coordinates (V, 3)
+    tri = p[torch.as_tensor(faces)]  # (F, 3 corners, 3)
+    z = tri[..., 2]  # (F, 3)
+    keep = (z > near).all(1)
+    tri = tri[keep]
+    z = z[keep]
+    ids = torch.nonzero(keep)[:, 0]  # each kept face's index (F',)
+    u = fx * tri[..., 0] / z + cx  # (F', 3) the corners in the image
+    v = fy * tri[..., 1] / z + cy
+
+    # Each face's box of pixel centres, clipped to the image.
+    u0 = u.min(1).values.ceil().clamp(0, W)
+    u1 = u.max(1).values.floor().clamp(-1, W - 1)
+    v0 = v.min(1).values.ceil().clamp(0, H)
+    v1 = v.max(1).values.floor().clamp(-1, H - 1)
+    bw = (u1 - u0 + 1).clamp(min=0).long()  # (F',)
+    bh = (v1 - v0 + 1).clamp(min=0).long()
+    count = bw * bh  # pixels in each box
+
+    best = torch.full((H * W,), torch.inf, dtype=torch.float64)
+    face = torch.full((H * W,), -1, dtype=torch.long)
+    for part in torch.arange(len(count)).split(max(1, chunk // max(int(count.max()), 1))):
+        f = part.repeat_interleave(count[part])  # (P,) a face for each (face, pixel) pair
+        if not len(f):
+            continue
+        start = torch.cumsum(count[part], 0) - count[part]  # (n,)
+        k = torch.arange(len(f)) - start.repeat_interleave(count[part])  # index in its box
+        pu = u0[f] + k % bw[f]  # (P,) the pixel centre
+        pv = v0[f] + k // bw[f]
+
+        # Barycentric coordinates of the pixel centre in the projected triangle.
+        a = torch.stack([u[f, 0], v[f, 0]], -1)
+        e1 = torch.stack([u[f, 1], v[f, 1]], -1) - a  # (P, 2)
+        e2 = torch.stack([u[f, 2], v[f, 2]], -1) - a
+        q = torch.stack([pu, pv], -1) - a
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        b1 = (q[:, 0] * e2[:, 1] - q[:, 1] * e2[:, 0]) / det
+        b2 = (e1[:, 0] * q[:, 1] - e1[:, 1] * q[:, 0]) / det
+        b0 = 1 - b1 - b2
+        inside = (b0 >= 0) & (b1 >= 0) & (b2 >= 0) & (det != 0)
+
+        inv_z = b0 / z[f, 0] + b1 / z[f, 1] + b2 / z[f, 2]  # perspective-correct
+        depth = torch.where(inside, 1 / inv_z, torch.inf)
+        pix = (pv * W + pu).long()
+        best.scatter_reduce_(0, pix, depth, "amin")
+        won = inside & (depth == best[pix])
+        face[pix[won]] = ids[f[won]]
+
+    depth = torch.where(torch.isinf(best), 0.0, best)
+    return depth.view(H, W).numpy(), face.view(H, W).numpy()
+
+
+def look_along(origin, direction):
+    """A camera-to-world pose (4, 4), OpenCV axes, at origin (3,) looking along direction (3,)."""
+    z = direction / np.linalg.norm(direction)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, y, z], 1)
+    c2w[:3, 3] = origin
+    return c2w
+
+
+def in_observed_space(point, views, K):
+    """Whether a point (3,) lies in front of the measured depth of some input view (c2w,
+    depth (H, W)): space an input frame saw as empty."""
+    fx, fy, cx, cy = K
+    for c2w, depth in views:
+        H, W = depth.shape
+        p = (point - c2w[:3, 3]) @ c2w[:3, :3]
+        if p[2] <= 0:
+            continue
+        u = round(fx * p[0] / p[2] + cx)
+        v = round(fy * p[1] / p[2] + cy)
+        if 0 <= u < W and 0 <= v < H and depth[v, u] > p[2]:
+            return True
+    return False
+
+
+def mesh_depth_l1(rec, gt, seen_faces, views, frame_K, ev, seed, log=None):
+    """Table 1's depth L1 (cm): the mean over ev.depth_views kept views (the markdown above) of
+    the mean |depth_gt - depth_rec| over all their pixels, of meshes rec and gt (verts, faces);
+    seen_faces (F_gt,) the ground-truth faces culling keeps; views the input views (c2w,
+    depth (H, W)) at their ground-truth poses, seen through frame_K -> (depth L1 in cm, views
+    kept, views drawn)."""
+    rng = np.random.default_rng(seed)
+    n = ev.depth_view_size
+    K = (ev.depth_view_focal, ev.depth_view_focal, (n - 1) / 2, (n - 1) / 2)
+    lo = gt[0].min(0)  # the ground-truth mesh's box
+    hi = gt[0].max(0)
+
+    errors = []
+    drawn = 0
+    while len(errors) < ev.depth_views and drawn < ev.depth_views * ev.depth_view_tries:
+        drawn += 1
+        origin = rng.uniform(lo, hi)
+        direction = rng.normal(size=3)
+        if not in_observed_space(origin, views, frame_K):
+            continue
+        c2w = look_along(origin, direction)
+        d_gt, shown = rasterize(*gt, c2w, K, n, n)
+        if (shown < 0).any() or not seen_faces[shown].all():
+            continue  # it shows a face no input frame saw, or nothing
+        d_rec = rasterize(*rec, c2w, K, n, n)[0]
+        errors.append(np.abs(d_gt - d_rec).mean())
+        progress(len(errors) - 1, ev.depth_views, "depth L1 (Table 1): rendered both meshes at", log)
+    need(errors, f"no view of {ev.depth_views * ev.depth_view_tries} drawn was observed by the "
+         "input frames (Table 1's depth L1)")
+    return 100 * float(np.mean(errors)), len(errors), drawn
+
+
 def table_row(name, m):
-    """The paper's Table 1 row for one scene: accuracy, completion, ratio, depth L1, PSNR."""
-    keys = ("acc_cm", "comp_cm", "comp_ratio_pct", "depth_l1_cm", "psnr_db")
+    """The paper's Table 1 row for one scene: accuracy, completion, ratio, depth L1 (the
+    meshes'), then the held-out views' depth L1 and PSNR."""
+    keys = ("acc_cm", "comp_cm", "comp_ratio_pct", "mesh_depth_l1_cm", "depth_l1_cm", "psnr_db")
     cols = [k for k in keys if k in m]
-    header = f"  {'scene':<10}" + "".join(f"{k:>15}" for k in cols)
-    row = f"  {name:<10}" + "".join(f"{m[k]:>15.3f}" for k in cols)
+    header = f"  {'scene':<10}" + "".join(f"{k:>17}" for k in cols)
+    row = f"  {name:<10}" + "".join(f"{m[k]:>17.3f}" for k in cols)
     return header + "\n" + row
+
+
+def table1_depth(run_dir, run, gt, log=None):
+    """Table 1's depth L1 of the run's mesh.ply against the ground truth gt (GroundTruth) ->
+    {"mesh_depth_l1_cm", "mesh_depth_views"}."""
+    rec = reconstruct.read_ply(os.path.join(run_dir, "mesh.ply"))[:2]
+    l1, kept, drawn = mesh_depth_l1(rec, gt.full, gt.seen, gt.views, run.scene.K, run.ev,
+                                    run.cfg.seed, log)
+    print(f"  Table 1's depth L1: {kept} views kept of {drawn} drawn", file=log)
+    return {"mesh_depth_l1_cm": l1, "mesh_depth_views": kept}
 
 
 def evaluate(run_dir, gt_mesh=None, device=None, flags=None):
@@ -121,38 +288,144 @@ def evaluate(run_dir, gt_mesh=None, device=None, flags=None):
     gt, why = ground_truth(run, gt_mesh)  # first: a bad mesh stops it before the work
     model, est = reconstruct.open_map(run_dir, device)
 
-    shown = reconstruct.shown_views(run.ev, len(run.ids))
-    views, pictures = reconstruct.reconstruct(run_dir, run, model, est, shown)
+    held_out = reconstruct.held_out_views(run_dir, run)
+    shown = reconstruct.shown_views(run.ev, held_out)
+    views, pictures = reconstruct.reconstruct(run_dir, run, model, est, held_out, shown)
     figures.write_views(pictures, run.cfg, run_dir, run.ev.picture_dpi)
     metrics = reconstruct.add_metrics(run_dir, views)
 
     if gt is not None:
         metrics = reconstruct.add_metrics(run_dir, mesh_scores(run_dir, run, gt))
+        metrics = reconstruct.add_metrics(run_dir, table1_depth(run_dir, run, gt))
     drawn = figures.write_all(run_dir, model, run, est)
     metrics = blend.blend_run(run_dir)
     return metrics, drawn, why
 
 
-def main(argv=None):
-    ap = reconstruct.run_parser(__doc__.split("\n")[0])
+# %% [markdown]
+# ## Another system's run, scored the same way
+#
+# A trajectory in TUM format (`t tx ty tz qx qy qz qw`, camera-to-world, OpenCV axes, t the
+# scene's timestamp or, without timestamps.txt, its frame number) and a mesh (binary PLY) from any
+# system are laid out as a run folder (config.json, metrics.json, traj_est.txt, mesh.ply culled
+# by the input views at that trajectory's poses, as dfslam's mesh is), and scored by the code
+# above: the same alignment, samples, culling and views.
+
+
+# %%
+INPUT_FIELDS = ("frames", "stride", "downscale", "crop_edge", "tr")  # Config's, for the frames
+
+
+def read_tum(path, stamps, tolerance=0.005):
+    """Camera-to-world poses (N, 4, 4) at the N stamps from a TUM trajectory file, NaN where it
+    has no line within tolerance (s) of a stamp."""
+    try:
+        rows = np.atleast_2d(np.loadtxt(path, comments="#"))
+    except (OSError, ValueError) as e:
+        raise dfslam.InputError(f"{path}: not a TUM trajectory ({e})") from None
+    need(rows.shape[1] == 8, f"{path}: {rows.shape[1]} columns, a TUM trajectory has 8")
+    poses = np.full((len(stamps), 4, 4), np.nan)
+    for n, t in enumerate(stamps):
+        k = np.abs(rows[:, 0] - t).argmin()
+        if abs(rows[k, 0] - t) <= tolerance:
+            poses[n] = np.eye(4)
+            poses[n, :3, :3] = Rotation.from_quat(rows[k, 4:8]).as_matrix()  # scalar-last
+            poses[n, :3, 3] = rows[k, 1:4]
+    return poses
+
+
+def foreign_run(scene_dir, traj, mesh, out, settings):
+    """Another system's trajectory (and mesh, or None) on the scene in scene_dir, read with the
+    scene's Config and `settings` (INPUT_FIELDS), laid out as a run folder out -> its
+    metrics (the ATE over the frames it has a pose for)."""
+    scene = dfslam.load_scene(scene_dir)
+    cfg = dfslam.as_config({**scene.config, **settings}, f"{scene_dir}/scene.json")
+    scene = dfslam.prepare_scene(scene, cfg, log=reconstruct.quiet)
+    ids = dfslam.frame_ids(cfg, scene)
+    stamps = [scene.timestamps[i] for i in ids]
+    poses = read_tum(traj, stamps)
+    has = np.isfinite(poses).all((1, 2))
+    need(has.any(), f"{traj}: no pose at any of the scene's {len(ids)} frames' timestamps")
+
+    os.makedirs(out, exist_ok=True)
+    dfslam.write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    metrics = {"scene": os.path.abspath(scene_dir), "n_frames": int(has.sum())}
+    if scene.poses is not None:
+        ok = has & np.isfinite(scene.poses[ids]).all((1, 2))
+        metrics.update(dfslam.ate(poses[ok, :3, 3], scene.poses[ids][ok, :3, 3]))
+    with open(os.path.join(out, "traj_est.txt"), "w") as f:
+        for n in np.nonzero(has)[0]:
+            f.write(dfslam.tum_line(stamps[n], poses[n]) + "\n")
+    if mesh:
+        verts, faces, colours = reconstruct.read_ply(mesh)
+        views = reconstruct.input_views(scene, np.array(ids)[has], poses[has])
+        used, faces = reconstruct.cull_unseen(verts, faces, views, scene.K, cfg.tr)
+        reconstruct.write_ply(os.path.join(out, "mesh.ply"), verts[used], faces,
+                              None if colours is None else colours[used])
+    dfslam.write_json(os.path.join(out, "metrics.json"), metrics)
+    return metrics
+
+
+def evaluate_files(scene_dir, traj, mesh, out, settings, gt_mesh=None, flags=None):
+    """Score another system's trajectory and mesh (foreign_run) as evaluate scores a dfslam run
+    -> the metrics, and why the mesh was not scored ("")."""
+    metrics = foreign_run(scene_dir, traj, mesh, out, settings)
+    run = reconstruct.open_scene(out, flags)
+    gt, why = ground_truth(run, gt_mesh)
+    if not mesh:
+        why = "no --mesh given"
+    elif gt is not None:
+        metrics = reconstruct.add_metrics(out, mesh_scores(out, run, gt))
+        metrics = reconstruct.add_metrics(out, table1_depth(out, run, gt))
+    return metrics, why
+
+
+def parser():
+    """evaluate's command line: a dfslam run's folder, or --scene with --traj (and --mesh)."""
+    ap = reconstruct.run_parser(__doc__.split("\n")[0], run_required=False)
     ap.add_argument("--gt-mesh", help="ground-truth mesh (default: the scene's mesh_gt.ply)")
-    args = ap.parse_args(argv)
+    files = ap.add_argument_group("another system's run (instead of RUN)")
+    files.add_argument("--scene", help="the scene it ran on (dfslam's layout)")
+    files.add_argument("--traj", help="its trajectory, TUM format, camera-to-world, OpenCV axes")
+    files.add_argument("--mesh", help="its mesh, binary PLY, world coordinates")
+    files.add_argument("--out", help="where the scores go (default: the trajectory's folder"
+                       " + /scored)")
+    for name in INPUT_FIELDS:
+        kind = type(getattr(dfslam.Config, name))
+        files.add_argument("--" + name.replace("_", "-"), type=kind,
+                           help=f"the frames it ran on: dfslam's --{name.replace('_', '-')}")
+    return ap
+
+
+def main(argv=None):
+    args = parser().parse_args(argv)
     try:
         flags = reconstruct.eval_flags(args)
-        metrics, drawn, why = evaluate(args.run, args.gt_mesh, args.device, flags)
+        if args.traj:
+            need(args.scene and not args.run, "--traj needs --scene (and no run folder)")
+            settings = {k: getattr(args, k) for k in INPUT_FIELDS if getattr(args, k) is not None}
+            out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.traj)), "scored")
+            metrics, why = evaluate_files(args.scene, args.traj, args.mesh, out, settings,
+                                          args.gt_mesh, flags)
+        else:
+            need(args.run, "give a run's folder, or --scene and --traj")
+            out = args.run
+            metrics, drawn, why = evaluate(args.run, args.gt_mesh, args.device, flags)
+            print(f"figures: {', '.join(drawn)} in {args.run}/figures/")
     except dfslam.InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    print(f"figures: {', '.join(drawn)} in {args.run}/figures/")
     if why:
         print(f"  accuracy and completion not scored: {why}")
     name = os.path.basename(os.path.normpath(metrics["scene"]))
+    if "ate_rmse_cm" in metrics and args.traj:
+        print(f"  {name}: ATE RMSE {metrics['ate_rmse_cm']:.3f} cm ({args.traj})")
     print(table_row(name, metrics))
     if "blend_ate_rmse_cm" in metrics:
         print(f"  ours, traj_blend.txt: ATE RMSE {metrics['blend_ate_rmse_cm']:.3f} cm "
               f"(traj_est.txt: {metrics['ate_rmse_cm']:.3f})")
-    print(f"  added to {os.path.join(args.run, 'metrics.json')}")
+    print(f"  added to {os.path.join(out, 'metrics.json')}")
     return 0
 
 

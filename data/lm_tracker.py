@@ -42,12 +42,21 @@ class LMConfig:
 KINECT_NOISE = (0.0012, 0.0019, 0.4)  # sigma = 1.2 mm + 1.9 mm (z/m - 0.4)^2, Nguyen et al. 2012
 
 
+def three_numbers(value):
+    """value a tuple of three ints or floats: scene.json's tools may hold anything (0.001, a
+    string, a list of two)."""
+    if not isinstance(value, tuple) or len(value) != 3:
+        return False
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+
+
 def check(lm, source):
     """lm (an LMConfig) if its values make sense, else InputError naming source."""
     dfslam.need(lm.tracker in ("adam", "lm"),
                 f"{source}: tracker is 'adam' or 'lm', not {lm.tracker!r}")
-    dfslam.need(len(lm.depth_noise) == 3 and lm.depth_noise[0] > 0,
-                f"{source}: depth_noise is three numbers a b c, sigma = a + b (D - c)^2, a > 0")
+    dfslam.need(three_numbers(lm.depth_noise) and lm.depth_noise[0] > 0,
+                f"{source}: depth_noise is three numbers a b c, sigma = a + b (D - c)^2, a > 0, "
+                f"not {lm.depth_noise!r}")
     return lm
 
 

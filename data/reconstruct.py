@@ -57,6 +57,11 @@ class EvalConfig:
     n_pictures: int = 3  # input | rendered | error pictures written
     picture_dpi: int = 100  # pixels per inch of each picture and figure (PNG)
     render_chunk: int = 8192  # rays per batch when rendering whole images
+    # -- depth L1 as the paper's Table 1 (the authors' eval_recon.py: 1000 views, 500 x 500, f 300)
+    depth_views: int = 1000  # paper: synthetic views of both meshes kept and scored
+    depth_view_size: int = 500  # authors: a view's width and height (px)
+    depth_view_focal: float = 300.0  # authors: a view's focal length (px)
+    depth_view_tries: int = 50  # ours: views drawn per view kept, before giving up
 
 
 def read_json(path):
@@ -165,6 +170,15 @@ def extract_mesh(model, bound, voxel, chunk):
 def cull_unseen(verts, faces, views, K, tr):
     """Faces with a vertex some view (c2w (4, 4), depth (H, W)) saw in front, inside the image and
     at most tr behind the depth (authors' culling) -> kept vertex ids, faces re-indexed."""
+    seen = seen_vertices(verts, views, K, tr)
+    kept = faces[seen[faces].any(1)]  # (F', 3) a vertex seen
+    used, remap = np.unique(kept, return_inverse=True)
+    return used, remap.reshape(-1, 3)
+
+
+def seen_vertices(verts, views, K, tr):
+    """Which vertices (V,) some view (c2w (4, 4), depth (H, W)) saw: in front, inside the image
+    and at most tr behind the depth measured there."""
     fx, fy, cx, cy = K
     seen = np.zeros(len(verts), bool)  # (V,) seen by any view yet
 
@@ -182,10 +196,7 @@ def cull_unseen(verts, faces, views, K, tr):
         cols = u.clip(0, W - 1).astype(int)
         d = np.where(ok, depth[rows, cols], 0)  # (V,) the depth measured there
         seen |= ok & (d > 0) & (d + tr >= p[:, 2])
-
-    kept = faces[seen[faces].any(1)]  # (F', 3) a vertex seen
-    used, remap = np.unique(kept, return_inverse=True)
-    return used, remap.reshape(-1, 3)
+    return seen
 
 
 # %%
@@ -352,14 +363,16 @@ def view_scores(colour, depth, rgb_hat, d_hat):
     return l1, -10 * math.log10(mse)
 
 
-def rerender_views(model, cfg, ev, scene, ids, est, shown=(), log=None):
-    """Depth L1 (cm) and PSNR (dB), the means over every eval_every-th input view re-rendered
-    at its estimated pose (scored on scored_pixels' eval_pixels), and for the positions in
-    `shown` the images {frame number: (colour, rgb, depth, d_hat)} (numpy) a picture of the
-    view needs, rendered whole. A progress line into log."""
+def rerender_views(model, cfg, ev, scene, ids, est, evals, shown=(), log=None):
+    """Depth L1 (cm) and PSNR (dB), the means over the input views at positions `evals`
+    (held_out_views) re-rendered at their estimated poses (scored on scored_pixels'
+    eval_pixels), and for the positions in `shown` the images {frame number: (colour, rgb,
+    depth, d_hat)} (numpy) a picture of the view needs, rendered whole. A progress line into
+    log. No view: no scores."""
     dev = next(model.parameters()).device
     gen = torch.Generator(dev).manual_seed(cfg.seed)
-    evals = list(range(0, len(ids), ev.eval_every))
+    if not evals:
+        return {}, {}
 
     l1 = []
     psnr = []
@@ -392,26 +405,37 @@ def rerender_views(model, cfg, ev, scene, ids, est, shown=(), log=None):
     return metrics, pictures
 
 
-def shown_views(ev, n_frames):
-    """The n_pictures positions, evenly among the re-rendered ones, that get a picture."""
-    evals = list(range(0, n_frames, ev.eval_every))
+def held_out_views(run_dir, run):
+    """The positions of the views scored: every eval_every-th of the frames the run did not map
+    (map.pt's keyframes), so that no view the map was fitted to is scored."""
+    saved = torch.load(os.path.join(run_dir, "map.pt"), map_location="cpu", weights_only=True)
+    mapped = set(saved["keyframe_ids"].tolist()) if "keyframe_ids" in saved else set()
+    held = [n for n in range(len(run.ids)) if n not in mapped]
+    return held[::run.ev.eval_every]
+
+
+def shown_views(ev, evals):
+    """The n_pictures positions, evenly among the re-rendered ones (evals), given a picture."""
+    if not evals:
+        return set()
     spread = np.linspace(0, len(evals) - 1, ev.n_pictures)
     picks = spread.round().astype(int)
     return {evals[k] for k in picks}
 
 
 # %%
-def reconstruct(run_dir, run, model, est, shown=(), log=None):
-    """The run in run_dir (open_scene's run, its map and poses): mesh.ply written, then its
-    views re-rendered -> their depth L1 and PSNR, and the pictures' images (rerender_views)."""
+def reconstruct(run_dir, run, model, est, evals, shown=(), log=None):
+    """The run in run_dir (open_scene's run, its map and poses): mesh.ply written, then the
+    views at positions evals re-rendered -> their depth L1 and PSNR, and the pictures' images
+    (rerender_views)."""
     cfg = run.cfg
     ev = run.ev
-    views = len(range(0, len(est), ev.eval_every))
-    print(f"{run_dir}: the mesh at {ev.mesh_voxel} m, {views} views re-rendered", file=log)
+    print(f"{run_dir}: the mesh at {ev.mesh_voxel} m, {len(evals)} views not mapped "
+          "re-rendered", file=log)
 
     path = os.path.join(run_dir, "mesh.ply")
     write_mesh(path, model, cfg, ev, run.scene, run.ids, est, log)
-    return rerender_views(model, cfg, ev, run.scene, run.ids, est, shown, log)
+    return rerender_views(model, cfg, ev, run.scene, run.ids, est, evals, shown, log)
 
 
 def add_metrics(run_dir, new):
@@ -422,10 +446,11 @@ def add_metrics(run_dir, new):
     return metrics
 
 
-def run_parser(description):
+def run_parser(description, run_required=True):
     """The tools' command line: the run's folder, --device, and a flag per EvalConfig field."""
     ap = argparse.ArgumentParser(description=description)
-    ap.add_argument("run", help="the folder dfslam.py wrote (out/<scene name>)")
+    ap.add_argument("run", nargs=None if run_required else "?",
+                    help="the folder dfslam.py wrote (out/<scene name>)")
     ap.add_argument("--device", help="where to render (default: the run's own)")
     dfslam.add_flags(ap, EvalConfig)
     return ap
@@ -442,14 +467,18 @@ def main(argv=None):
     try:
         run = open_scene(args.run, eval_flags(args))
         model, est = open_map(args.run, args.device)
-        metrics = reconstruct(args.run, run, model, est)[0]
+        metrics = reconstruct(args.run, run, model, est, held_out_views(args.run, run))[0]
     except dfslam.InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
     add_metrics(args.run, metrics)
-    print(f"  depth L1 {metrics['depth_l1_cm']:.3f} cm, PSNR {metrics['psnr_db']:.3f} dB; "
-          f"mesh.ply and metrics.json in {args.run}/")
+    if metrics:
+        print(f"  held-out views: depth L1 {metrics['depth_l1_cm']:.3f} cm, PSNR "
+              f"{metrics['psnr_db']:.3f} dB")
+    else:
+        print("  no held-out view to re-render: the run mapped every frame")
+    print(f"  mesh.ply and metrics.json in {args.run}/")
     return 0
 
 
