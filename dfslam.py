@@ -9,10 +9,12 @@ Included, in the paper's order, as the paper gives it and, where it is silent, a
 code runs it: factor grids (multi-level basis grids tiled over the scene x a coefficient grid,
 for geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and
 feature-integration colour rendering, the four losses, constant-velocity tracking by Adam,
-windowed keyframe mapping with joint pose refinement. The one thing of ours: a faster CPU lookup
-that gives the same values. Then what the command needs: the scene reader (one layout:
-data/prepare_*.py convert other datasets), the run's trajectory, metrics and map, and the
-command line.
+windowed keyframe mapping with joint pose refinement. Where this file departs from both the
+paper and the authors' code (the pose's variables, the ranked window, the SDF bands' means,
+the untracked-frame rule, a faster CPU lookup with the same values, ...), the README's
+"Departures" table lists each with its reason. Then what the command needs: the scene reader
+(one layout: data/prepare_*.py convert other datasets), the run's trajectory, metrics and map,
+and the command line.
 Beside it in data/, each plugging into this file's loop or reading a run's folder through its
 functions: our additions that change results (data/lm_tracker.py: Levenberg-Marquardt tracking,
 depth-noise weights, a warm-up; data/blend.py: a trajectory from the refined keyframes), the
@@ -57,9 +59,11 @@ from scipy.spatial.transform import Rotation
 # is silent, as the authors' code runs it, in the paper's order: the scene representation
 # (Sec. 3.1), feature integration rendering (Sec. 3.2), the losses, tracking and mapping
 # (Sec. 3.3); then what a run needs around the method: the scene reader, the trajectory, and the
-# command line. The one piece of ours, a faster CPU lookup with the same values, sits after the
-# loop. What is not the method lives beside this file in `data/`, and so does every addition of
-# ours that changes a result (`lm_tracker.py`, `blend.py`).
+# command line. Where it departs from the paper and from the authors' code, the README's
+# "Departures" table lists each choice with its reason, and the cell that makes it says so; a
+# faster CPU lookup with the same values sits after the loop. What is not the method lives beside
+# this file in `data/`, and so does every addition of ours that changes a result
+# (`lm_tracker.py`, `blend.py`).
 #
 # Each section opens with the paper's equations, numbered as the paper numbers them, and then the
 # code; the line that computes an equation carries `# Eq. (k)`. The cells only define functions:
@@ -138,8 +142,9 @@ class Config:
     track_pixels: int = 2000  # paper: R_t
     track_iters: int = 8  # paper (Replica)
     track_edge: int = 75  # authors: border (px of the input, before --downscale) not tracked
+    pose_vars: str = "quaternion"  # authors: Adam on (q, t in the world); "twist": ours, T0 exp(xi)
     track_lr_trans: float = 0.002  # authors' lr_T (m)
-    track_lr_rot: float = 0.002  # authors' lr_R 0.001 on a quaternion ~ 0.002 rad
+    track_lr_rot: float = 0.002  # rad; the quaternion takes half: the authors' lr_R 0.001
     track_betas: tuple = (0.5, 0.999)  # authors: Adam betas for the pose
     track_outlier: float = 10.0  # authors: depth/SDF terms skip rays > 10 x median depth error
     # -- mapping (Sec. 3.3; learning rates, iterations of frame 0 and window logic from the authors)
@@ -147,11 +152,11 @@ class Config:
     map_pixels: int = 4000  # paper: R_m, split evenly over the window
     map_iters: int = 15  # paper (Replica)
     map_iters_first: int = 1000  # authors: first frame, pose fixed, map only
-    map_window: int = 20  # authors' |W|; paper: |W|-2 co-visible (here: ranked) + last + current
+    map_window: int = 20  # |W|, frames: 18 co-visible (ranked) + last + current (authors' 20: 22)
     map_lr_grid: float = 0.02  # authors: all factor grids
     map_lr_mlp: float = 0.001  # authors: both decoders
     map_lr_trans: float = 0.001  # authors: joint pose refinement, translation (m)
-    map_lr_rot: float = 0.002  # authors' 0.001 on a quaternion ~ 0.002 rad
+    map_lr_rot: float = 0.002  # rad; the quaternion takes half: the authors' 0.001
     map_betas: tuple = (0.9, 0.99)  # authors: a fresh Adam per mapping call
     joint_after: int = 4  # authors: refine window poses once more than 4 keyframes exist
     covis_pixels: int = 50  # authors: pixels back-projected to measure co-visibility
@@ -174,10 +179,17 @@ class Config:
 # ## Preliminaries: poses, rays and samples
 #
 # A pose is a rigid motion $\mathbf{T} \in SE(3)$. Tracking and mapping never optimise its sixteen
-# entries: they optimise a twist $\xi = (\rho, \phi) \in \mathbb{R}^6$ applied on the right,
-# $\mathbf{T} = \mathbf{T}_0 \exp(\xi^\wedge)$, so that every iterate is a rotation and a
-# translation. The twist starts at zero for each frame tracked and each window mapped: the
-# optimiser moves a small increment around the starting pose, never the matrix itself.
+# entries. As the authors' code (`src/common.py`, `Tracker.run`), Adam moves a quaternion
+# $q = (w, x, y, z)$, made a rotation after normalising, and the camera centre $t$ in world
+# coordinates, both started at the pose to refine: every iterate is a rotation and a translation.
+# A unit quaternion's $(x, y, z)$ is $\sin(\theta / 2)$ times the axis, so a rate in radians is
+# halved for it. The other choice, ours (`pose_vars = "twist"`): a twist
+# $\xi = (\rho, \phi) \in \mathbb{R}^6$ applied on the right, $\mathbf{T} = \mathbf{T}_0
+# \exp(\xi^\wedge)$, started at zero, which moves the pose in the camera's own axes. Which
+# axes matters to Adam, whose early steps are about its rate along each variable whatever the
+# gradient's size: a 2.5 cm move that lies 1.8 cm along its largest world axis but 2.2 cm along
+# its largest camera axis (frame 1 of the harder room 1) is within reach of ten 2 mm steps in the
+# first and not the second (the README measures both).
 #
 # A pixel $(u, v)$ casts a ray from the camera centre $\mathbf{o}$ along $\mathbf{d}$, and the
 # paper's samples on it are
@@ -236,6 +248,67 @@ def se3_exp(xi):
     return torch.cat([top, bottom], -2)  # (..., 4, 4)
 
 
+# %%
+def quaternion_to_rotation(q):
+    """Rotations (..., 3, 3) of quaternions q (..., 4) = (w, x, y, z), normalised first (as the
+    authors' pytorch3d: any nonzero q is a rotation)."""
+    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
+    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    return torch.stack([torch.stack(row, -1) for row in rows], -2)
+
+
+def rotation_to_quaternion(R):
+    """Unit quaternions (..., 4) = (w, x, y, z) of rotations R (..., 3, 3): of the four ways to
+    read one off R, the best conditioned, whose largest component comes out positive (as the
+    authors' pytorch3d 0.7.1)."""
+    m = R.unbind(-1)
+    m = [c.unbind(-1) for c in m]  # m[j][i] = R[i, j]
+    (r00, r10, r20), (r01, r11, r21), (r02, r12, r22) = m
+    candidates = torch.stack([
+        torch.stack([1 + r00 + r11 + r22, r21 - r12, r02 - r20, r10 - r01], -1),
+        torch.stack([r21 - r12, 1 + r00 - r11 - r22, r10 + r01, r02 + r20], -1),
+        torch.stack([r02 - r20, r10 + r01, 1 - r00 + r11 - r22, r21 + r12], -1),
+        torch.stack([r10 - r01, r02 + r20, r21 + r12, 1 - r00 - r11 + r22], -1),
+    ], -2)  # (..., 4, 4): row k is 4 q_k q, up to its scale
+    k = torch.diagonal(candidates, dim1=-2, dim2=-1).argmax(-1)  # the largest 4 q_k^2
+    q = candidates.gather(-2, k[..., None, None].expand(*k.shape, 1, 4))[..., 0, :]
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def pose_of(q, t):
+    """Poses (..., 4, 4) of quaternions q (..., 4) and world translations t (..., 3)."""
+    top = torch.cat([quaternion_to_rotation(q), t[..., None]], -1)  # (..., 3, 4)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1
+    return torch.cat([top, bottom], -2)
+
+
+def pose_variables(T0, pose_vars, lr_trans, lr_rot, trainable=True):
+    """What Adam moves to refine poses T0 (..., 4, 4) -> its parameter groups at lr_trans (m)
+    and lr_rot (rad), and a function giving the poses they stand for now: the authors'
+    quaternion and world translation started at T0 (the quaternion at lr_rot / 2), or with
+    pose_vars "twist" ours, a twist on the right started at 0, T0 exp(xi)."""
+    if pose_vars == "twist":
+        rho = T0.new_zeros(T0.shape[:-2] + (3,), requires_grad=trainable)  # translation (m)
+        phi = T0.new_zeros(T0.shape[:-2] + (3,), requires_grad=trainable)  # rotation (rad)
+        groups = [{"params": [rho], "lr": lr_trans}, {"params": [phi], "lr": lr_rot}]
+
+        def poses():
+            return T0 @ se3_exp(torch.cat([rho, phi], -1))
+        return groups, poses
+
+    q = rotation_to_quaternion(T0[..., :3, :3]).requires_grad_(trainable)
+    t = T0[..., :3, 3].clone().requires_grad_(trainable)
+    groups = [{"params": [t], "lr": lr_trans}, {"params": [q], "lr": lr_rot / 2}]
+
+    def poses():
+        return pose_of(q, t)
+    return groups, poses
+
+
+# %%
 def orthonormalize(T):
     """T (..., 4, 4) with its rotation replaced by the nearest one, U V^T: float32 products of
     poses drift off SO(3), compounding along a sequence (the authors' quaternions are normalised
@@ -440,6 +513,11 @@ def dct_atoms(channels, reso):
 # repeating every $M \cdot 99 / 384 = 3.0$ m, cells of 3.1 cm; a dense 18-channel grid of
 # $M / 384$ cells over the same bound would hold $4.3 \cdot 10^8$ parameters, about 80 times the
 # geometry's budget. The price of a fixed size is resolution, which falls as the scene grows.
+#
+# Tiles do not join smoothly. The map jumps from 1 back to 0 at every tile border, and a basis
+# grid's two end faces hold different values (its cosine atoms already do: 1, 0, -1, 0, ...), so
+# $b(x)$, and with it $f$ and $s$, jump there (a test measures it); the SDF's normals, the pose
+# gradients and the mesh all see the seams, which the factor-grid figure draws dashed.
 
 
 # %%
@@ -505,10 +583,14 @@ class FactorGrids(nn.Module):
 # s(x_i) = \mathrm{MLP}_g(f_g(x_i)) \tag{1}
 # $$
 #
-# The geometry decoder turns a geometry feature into a truncated signed distance. What readers
-# most often get wrong: $s$ is in units of $tr$, not metres. $s = 1$ is $tr = 6$ cm or more in
-# front of a surface, $s = 0$ on it, $s < 0$ behind it. Eq. (2)'s $\beta = 10$ only makes sense
-# on that scale, and Eq. (9)-(10) then compare $s$ with 1 and $s\,tr$ with a distance in metres.
+# The geometry decoder turns a geometry feature into a truncated signed distance. Here $s$ is in
+# units of $tr$, as in the authors' code (after ESLAM): $s = 1$ is $tr = 6$ cm or more in front
+# of a surface, $s = 0$ on it, $s < 0$ behind it. The paper's Eq. (9)-(10) write it in metres,
+# $(s - tr)^2$ and $(s + z - D)^2$; this file follows the code, a departure the README lists,
+# because Eq. (2)'s $\beta = 10$ works only on that scale: with $s$ in metres, $\sigma(-10 s)$
+# stays within 0.35-0.65 across the band $|s| < tr$, an opacity above 0.97 at every sample of
+# it, so no sample near a surface would be empty.
+# Eq. (9)-(10) then compare $s$ with 1 and $s\,tr$ with a distance in metres.
 #
 # How many layers: the paper's "single-layer MLP with 64 channels in the hidden layer" (geometry)
 # and "two-layer MLP with 128 channels" (colour) count linear layers, as the authors' configs do:
@@ -711,19 +793,24 @@ def composite(color_decoder, sdf, f_a, z_vals, *, beta, detach_color_weights,
 # ray without depth as they do: `n_strat` depths evenly from the camera to where the ray leaves the
 # bound, jittered, then `n_surf` more drawn by the weights of Eq. (3) that the map gives those
 # (NeRF's hierarchical sampling), so that they gather where the map already holds a surface. Such a
-# ray reaches the colour term alone. Tracking draws its $R_t$ pixels among those with depth; the
-# authors' tracker draws them over the image and drops those without (the same rays, fewer of them).
-# A depth-less ray's samples carry no gradient, as theirs do not. Two slips of their sampler are not
-# copied: it reads those points' TSDF at coordinates normalised twice, and it inverts a CDF it never
-# normalises.
+# ray reaches the colour term alone (its samples lie nowhere near a measured depth, so Eq. (8)-(10)
+# have nothing to compare them with). Tracking draws its $R_t$ pixels among those with depth; the
+# authors' tracker (`Tracker.optimize_tracking`) draws them over the image and drops those without,
+# so it keeps fewer of its 2000. Only the sample *depths* are placed without a gradient, as the
+# authors' sampler runs under `no_grad`; the points $\mathbf{o} + z_i \mathbf{d}$ still move with
+# the window's poses, so through the colour term such a ray sends gradients to those poses, the
+# appearance grids and the colour decoder, and to the geometry where colour weights are attached
+# (a test checks both). Two slips of their sampler are not copied: it reads those points' TSDF at
+# coordinates normalised twice, and it inverts a CDF it never normalises.
 
 
 # %%
 def sample_z_without_depth(model, rays_o, rays_d, *, n_strat, n_surf, beta, gen):
     """Depths of samples (R, S) along rays (R, 3) without a measured depth, placed as the
-    authors' mapper places them, and like theirs without a gradient (to the pose, say): n_strat
-    evenly from the camera to 1 cm past where the ray leaves the bound, jittered; then n_surf
-    more drawn by the weights, Eq. (3), the map gives those."""
+    authors' mapper places them, and like theirs under no_grad (the depths carry no gradient;
+    the points o + z d built from them do): n_strat evenly from the camera to 1 cm past where
+    the ray leaves the bound, jittered; then n_surf more drawn by the weights, Eq. (3), the map
+    gives those."""
     with torch.no_grad():
         far = ray_exit(rays_o, rays_d, model.geo.bound) + 0.01  # (R,)
         t = torch.linspace(0, 1, n_strat, device=far.device)
@@ -983,11 +1070,10 @@ def untracked(bound, cfg, K, depth, T):
 # Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. Each of `track_iters`
 # iterations draws $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with the
 # tracking weights, and takes an Adam step; the pose kept is the one with the lowest loss seen, not
-# the last. The optimiser, its betas and its rates are the authors', but not its variables: they
-# move a quaternion and a world translation, this file the twist $\xi$ on the right of the guess
-# (the preliminaries), their quaternion rate doubled into radians (a unit quaternion moves by half
-# the angle). `slam` takes the tracker as a parameter: any function called as `track` is
-# (`data/lm_tracker.py` has ours).
+# the last (as the authors' `Tracker.run`; each loss is that iteration's own batch of pixels, so
+# two losses compare different rays). The optimiser, its betas, rates and variables (a quaternion
+# and a world translation: the preliminaries) are the authors'. `slam` takes the tracker as a
+# parameter: any function called as `track` is (`data/lm_tracker.py` has ours).
 
 
 # %%
@@ -1004,18 +1090,14 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
     if not frac > 0:
         return
 
-    # The pose is T_init exp(rho, phi): Adam moves a small increment, not the matrix.
-    dev = depth.device
-    rho = torch.zeros(3, device=dev, requires_grad=True)  # translation increment (m)
-    phi = torch.zeros(3, device=dev, requires_grad=True)  # rotation increment (rad)
-    groups = [{"params": [rho], "lr": cfg.track_lr_trans},
-              {"params": [phi], "lr": cfg.track_lr_rot}]
+    # Adam moves the pose's variables (the preliminaries), not the matrix.
+    groups, pose = pose_variables(T_init, cfg.pose_vars, cfg.track_lr_trans, cfg.track_lr_rot)
     opt = torch.optim.Adam(groups, betas=cfg.track_betas)
 
     model.requires_grad_(False)  # the map is frozen: no gradients into grids or decoders
     try:
         for _ in range(iters):
-            T = T_init @ se3_exp(torch.cat([rho, phi]))
+            T = pose()
             uv = sample_pixels(usable[None], cfg.track_pixels, frac, gen, edge=e)[0]  # (R, 2)
             u = uv[:, 0]
             v = uv[:, 1]
@@ -1074,9 +1156,11 @@ def track(model, cfg, K, colour, depth, T_init, gen, n=0):
 # which after the camera comes back may be old. The latest keyframes would re-fit what was just
 # fitted. Co-visibility is measured much as the authors do: points along 50 of the current frame's
 # rays with depth, over $[0.8\,D, D + 0.5$ m$]$, and for each keyframe the share of them inside
-# its image; the keyframes are projected at their refined poses (the authors' at their tracked
-# ones), and the 50 are drawn among the pixels with depth (theirs: drawn, then kept if they have
-# depth).
+# its image; the keyframes are projected at their poses as the windows have refined them so far
+# (the authors', in `Mapper.keyframe_selection_overlap`, at `estimate_c2w_list`: as tracked, or
+# for a keyframe mapped with joint refinement the pose after its own window, never a later
+# window's), and the 50 are drawn among the pixels with depth (theirs: drawn, then kept if they
+# have depth).
 
 
 # %%
@@ -1182,10 +1266,10 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     dev = c2w.device
     every = torch.ones_like(depths, dtype=torch.bool)  # (B, H, W): rays with depth or without
 
-    # Pose increments as in track; frames before n_fixed are held (free = 0).
-    rho = torch.zeros(B, 3, device=dev, requires_grad=B > n_fixed)
-    phi = torch.zeros(B, 3, device=dev, requires_grad=B > n_fixed)
-    free = (torch.arange(B, device=dev) >= n_fixed).float()[:, None]  # (B, 1)
+    # The poses' variables as in track; frames before n_fixed are held at c2w.
+    pose_groups, pose = pose_variables(c2w, cfg.pose_vars, cfg.map_lr_trans, cfg.map_lr_rot,
+                                       trainable=B > n_fixed)
+    free = (torch.arange(B, device=dev) >= n_fixed)[:, None, None]  # (B, 1, 1)
 
     # A fresh Adam every call (as the authors). Shared grids are listed once.
     grids = [*model.geo.parameters(), *model.app.parameters()]
@@ -1193,8 +1277,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     decoders = [*model.geo_decoder.parameters(), *model.color_decoder.parameters()]
     groups = [{"params": grids, "lr": cfg.map_lr_grid},
               {"params": decoders, "lr": cfg.map_lr_mlp},
-              {"params": [rho], "lr": cfg.map_lr_trans},
-              {"params": [phi], "lr": cfg.map_lr_rot}]
+              *pose_groups]
     fused = dev.type in ("cpu", "cuda")  # a step in one pass over the ~10 M parameters
     opt = torch.optim.Adam(groups, betas=cfg.map_betas, fused=fused)
 
@@ -1202,7 +1285,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     fid = torch.arange(B, device=dev).repeat_interleave(n)  # each ray's frame (R,)
     loss = torch.zeros((), device=dev)
     for _ in range(iters):
-        T = c2w @ se3_exp(torch.cat([rho, phi], -1) * free)  # (B, 4, 4)
+        T = torch.where(free, pose(), c2w)  # (B, 4, 4)
         uv = sample_pixels(every, n, 1.0, gen).reshape(-1, 2)  # (R, 2)
         u = uv[:, 0]
         v = uv[:, 1]
@@ -1215,7 +1298,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
         loss.backward()
         opt.step()
 
-    T = c2w @ se3_exp(torch.cat([rho, phi], -1) * free)
+    T = torch.where(free, pose(), c2w)
     return orthonormalize(T).detach(), loss.item()
 
 

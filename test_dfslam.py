@@ -13,6 +13,7 @@ import functools
 import importlib.util
 import inspect
 import io
+import itertools
 import json
 import math
 import os
@@ -519,6 +520,28 @@ def test_periodic_coords_tile_the_scene():
     # a point a quarter period in sits a quarter of the way across its tile
     quarter = dfslam.periodic_coords(torch.full((1, 3), 0.175), origin, period)
     torch.testing.assert_close(quarter, torch.full((1, 3), 0.25))
+
+
+def test_the_basis_features_jump_at_a_tile_border_and_are_smooth_within_a_tile():
+    """The tiling's seams: at a border of the finest geometry level (along z, where the cosine
+    atoms vary) b(x) jumps, already at initialisation, by far more than between two points as
+    close together inside a tile."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config(scene.config)
+    model = dfslam.SceneModel(cfg, scene.bound)
+    lo = model.geo.bound[:, 0]
+    period = model.geo.periods[-1].item()
+    finest = slice(sum(cfg.basis_dims[:-1]), None)  # the finest level's channels
+    eps = 1e-4
+    border = lo[2].item() + period  # the first border along z
+    z = torch.tensor([border - 2 * eps, border - eps, border + eps])
+    x = torch.stack([torch.full((3,), 0.1), torch.full((3,), 0.2), z], -1)  # (3, 3)
+    with torch.no_grad():
+        b = model.geo.basis_features(x)[:, finest]
+    within = (b[1] - b[0]).abs().max()
+    across = (b[2] - b[1]).abs().max()
+    assert across > 1e-3
+    assert across > 100 * within
 
 
 def test_dct_atoms_beyond_the_first_are_mean_free_unit_and_distinct():
@@ -1135,13 +1158,78 @@ def pose_increment(T, T1):
     return rho, phi
 
 
-def test_each_pose_learning_rate_moves_its_own_half_of_the_pose(tiny_model, spy):
+def test_quaternions_make_scipys_rotations_and_come_back_with_their_largest_part_positive():
+    """quaternion_to_rotation against scipy (real first here, last there), for unnormalised q
+    too; rotation_to_quaternion inverts it, up to the sign, which makes the largest component
+    positive (pytorch3d 0.7.1's rule, the authors')."""
+    gen = torch.Generator().manual_seed(0)
+    q = torch.randn(200, 4, generator=gen, dtype=torch.float64)
+    q[:50] *= 3.0  # not unit
+    R = dfslam.quaternion_to_rotation(q)
+    expected = Rotation.from_quat(q[:, [1, 2, 3, 0]].numpy()).as_matrix()
+    np.testing.assert_allclose(R.numpy(), expected, atol=1e-12)
+    back = dfslam.rotation_to_quaternion(R)
+    unit = q / q.norm(dim=-1, keepdim=True)
+    sign = torch.sign((back * unit).sum(-1, keepdim=True))
+    torch.testing.assert_close(back, sign * unit)
+    largest = back.abs().argmax(-1)
+    assert (back.gather(-1, largest[:, None]) > 0).all()
+
+
+def quaternion_step(T0, T1, step):
+    """Whether T1's rotation is T0's quaternion with each component moved by +-step, then
+    normalised (some choice of the 16 signs)."""
+    q0 = dfslam.rotation_to_quaternion(T0[:3, :3].double())
+    q1 = dfslam.rotation_to_quaternion(T1[:3, :3].double())
+    for signs in itertools.product((-1.0, 1.0), repeat=4):
+        q = q0 + step * torch.tensor(signs, dtype=torch.float64)
+        if torch.allclose(q / q.norm(), q1, atol=2e-6):
+            return True
+    return False
+
+
+def test_each_pose_learning_rate_moves_its_own_variables_by_it(tiny_model, spy):
     """Adam's first step moves every parameter by its learning rate, so the second iteration's
-    pose is T exp(xi) with |rho_k| = lr_trans and |phi_k| = lr_rot: in tracking and in mapping,
-    where the window's first frame is held."""
+    pose has the camera centre moved by lr_trans along each world axis and the quaternion's
+    four components by lr_rot / 2 (the authors' variables): in tracking and in mapping, where
+    the window's first frame is held."""
     scene, cfg, model = tiny_model
     cfg = dataclasses.replace(
         cfg,
+        track_iters=2,
+        map_iters=2,
+        track_lr_trans=0.003,
+        track_lr_rot=0.007,
+        map_lr_trans=0.004,
+        map_lr_rot=0.009,
+    )
+    calls = spy("frame_loss")
+    colour, depth, T = tiny_frame(scene, 2)
+    g = torch.Generator().manual_seed(0)
+    dfslam.track(model, cfg, scene.K, colour, depth, T, g)
+    second = calls[1]["c2w"][0].detach()
+    assert np.allclose((second[:3, 3] - T[:3, 3]).abs(), 0.003, rtol=0.05)
+    assert quaternion_step(T, second, 0.0035)
+    assert not quaternion_step(T, second, 0.007)
+
+    calls.clear()
+    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
+    dfslam.map_window(model, cfg, scene.K, [kf, kf], g, iters=2, n_fixed=1)
+    second = calls[1]["c2w"].detach()
+    free = second[cfg.map_pixels // 2]  # the free frame's first ray
+    assert np.allclose((free[:3, 3] - T[:3, 3]).abs(), 0.004, rtol=0.05)
+    assert quaternion_step(T, free, 0.0045)
+    torch.testing.assert_close(second[0], T)  # the first frame is held
+
+
+def test_each_pose_learning_rate_moves_its_own_half_of_the_twist(tiny_model, spy):
+    """With pose_vars "twist" (ours), the second iteration's pose is T exp(xi) with |rho_k| =
+    lr_trans and |phi_k| = lr_rot: in tracking and in mapping, where the window's first frame
+    is held."""
+    scene, cfg, model = tiny_model
+    cfg = dataclasses.replace(
+        cfg,
+        pose_vars="twist",
         track_iters=2,
         map_iters=2,
         track_lr_trans=0.003,
@@ -1461,11 +1549,11 @@ def test_mapping_adam_has_its_own_betas_and_a_rate_for_grids_decoders_and_each_p
             rates["grids"] = group["lr"]
         elif ids == decoders:
             rates["decoders"] = group["lr"]
-        else:
+        else:  # the window's translations (2, 3) and quaternions (2, 4), the latter at half
             assert len(group["params"]) == 1
-            assert group["params"][0].shape == (2, 3)
-            rates.setdefault("poses", []).append(group["lr"])
-    assert rates == {"grids": 0.011, "decoders": 0.0022, "poses": [0.0033, 0.0044]}
+            rates.setdefault("poses", []).append((tuple(group["params"][0].shape), group["lr"]))
+    assert rates == {"grids": 0.011, "decoders": 0.0022,
+                     "poses": [((2, 3), 0.0033), ((2, 4), 0.0022)]}
 
 
 def test_mapping_rejects_no_ray_as_an_outlier(tiny_model, spy):
@@ -1534,8 +1622,9 @@ def test_a_ray_without_depth_reaches_the_colour_term_alone_and_only_with_holes(s
 
 def test_a_ray_without_depth_along_an_axis_leaves_the_window_poses_finite():
     """Pixels at the principal point's row and column of identity cameras cast rays with a
-    direction component of 0, where ray_exit divides by 0. Their samples carry no gradient, as
-    the authors' do, so the window's poses stay finite (NaN while the exit depth carried one)."""
+    direction component of 0, where ray_exit divides by 0. Their sample depths carry no
+    gradient, as the authors' do not, so the window's poses stay finite (NaN while the exit
+    depth carried one)."""
     cfg = small_cfg(map_pixels=400)
     K = (8.0, 8.0, 4.0, 4.0)
     model = dfslam.SceneModel(cfg, [[-2, 2], [-2, 2], [-1, 3]])
@@ -1548,6 +1637,38 @@ def test_a_ray_without_depth_along_an_axis_leaves_the_window_poses_finite():
                                     iters=3, n_fixed=1)
     assert torch.isfinite(poses).all()
     assert math.isfinite(loss)
+
+
+@pytest.mark.parametrize("detach", [True, False])
+def test_a_ray_without_depth_sends_gradients_through_its_points_not_its_depths(detach):
+    """Rays without depth in mapping: their sample depths are placed under no_grad, but the
+    points o + z d move with the pose, so the colour term sends a gradient to the pose, the
+    appearance grids and the colour decoder; to the geometry only where colour weights are
+    attached (detach_color_weights False, the converters' TUM and ScanNet)."""
+    cfg = small_cfg(detach_color_weights=detach)
+    torch.manual_seed(0)
+    model = dfslam.SceneModel(cfg, [[-3, 3], [-3, 3], [-1, 5]])
+    with torch.no_grad():
+        model.geo.coeff.normal_()  # a map with some surface, so that the weights are not 0
+    gen = torch.Generator().manual_seed(0)
+    uv = torch.randint(0, 48, (20, 2), generator=gen)
+    xi = torch.zeros(6, requires_grad=True)
+    c2w = (torch.eye(4) @ dfslam.se3_exp(xi)).expand(20, 4, 4)
+    depth = torch.zeros(20)  # no ray has depth
+    rgb = torch.rand(20, 3, generator=gen)
+    rays_o, rays_d = dfslam.pixel_rays(uv.float(), K_SMALL, c2w)
+    z = dfslam.sample_z_without_depth(model, rays_o, rays_d, n_strat=cfg.n_strat,
+                                      n_surf=cfg.n_surf, beta=cfg.beta, gen=gen)
+    assert not z.requires_grad  # the depths: none
+    loss, terms = dfslam.frame_loss(model, cfg, K_SMALL, uv, c2w, rgb, depth, gen,
+                                    weights=cfg.map_weights, outlier=float("inf"), holes=True)
+    assert terms.depth == 0 and terms.free_space == 0  # the colour term alone
+    loss.backward()
+    assert xi.grad.abs().sum() > 0  # the pose
+    assert model.app.coeff.grad.abs().sum() > 0  # the appearance grids
+    assert all(p.grad.abs().sum() > 0 for p in model.color_decoder.parameters())
+    geometry = model.geo.coeff.grad
+    assert (geometry is None or geometry.abs().sum() == 0) == detach
 
 
 def test_ray_exit_is_where_a_marched_ray_leaves_the_bound():
@@ -4631,7 +4752,8 @@ def slow_ray_depths(verts, faces, K, H, W):
                 s = -a
                 q = np.cross(s, e1)
                 b1, b2, t = (s @ p) / det, (d @ q) / det, (e2 @ q) / det
-                if b1 >= 0 and b2 >= 0 and b1 + b2 <= 1 and t > 0 and (face[v, u] < 0 or t < depth[v, u]):
+                hit = b1 >= 0 and b2 >= 0 and b1 + b2 <= 1 and t > 0
+                if hit and (face[v, u] < 0 or t < depth[v, u]):
                     depth[v, u], face[v, u] = t, k
     return depth, face
 
@@ -4819,12 +4941,13 @@ def test_the_scenes_tools_set_the_evaluation_and_a_flag_overrides_them(tmp_path)
     scene = copy_tiny(tmp_path / "scene", 3)
     run_dir = str(fake_run(tmp_path, scene, mesh=False))
     EvalConfig = reconstruct.EvalConfig
-    assert reconstruct.open_scene(run_dir).ev == EvalConfig(mesh_voxel=0.02)
+    tiny_tools = dict(mesh_voxel=0.02, depth_views=100, depth_view_size=100, depth_view_focal=60)
+    assert reconstruct.open_scene(run_dir).ev == EvalConfig(**tiny_tools)
     parser = reconstruct.run_parser("the evaluation")
     args = parser.parse_args([run_dir, "--mesh-voxel", "0.05", "--eval-every", "2"])
     flags = reconstruct.eval_flags(args)
     assert flags == {"mesh_voxel": 0.05, "eval_every": 2}
-    overridden = EvalConfig(mesh_voxel=0.05, eval_every=2)
+    overridden = EvalConfig(**{**tiny_tools, "mesh_voxel": 0.05, "eval_every": 2})
     assert reconstruct.open_scene(run_dir, flags).ev == overridden
     (scene / "scene.json").write_text(json.dumps(tiny_meta(tools=None)))
     assert reconstruct.open_scene(run_dir).ev == EvalConfig()

@@ -253,17 +253,19 @@ def mesh_depth_l1(rec, gt, seen_faces, views, frame_K, ev, seed, log=None):
             continue  # it shows a face no input frame saw, or nothing
         d_rec = rasterize(*rec, c2w, K, n, n)[0]
         errors.append(np.abs(d_gt - d_rec).mean())
-        progress(len(errors) - 1, ev.depth_views, "depth L1 (Table 1): rendered both meshes at", log)
+        progress(len(errors) - 1, ev.depth_views, "Table 1's depth L1: synthetic", log)
     need(errors, f"no view of {ev.depth_views * ev.depth_view_tries} drawn was observed by the "
          "input frames (Table 1's depth L1)")
     return 100 * float(np.mean(errors)), len(errors), drawn
 
 
+TABLE_KEYS = ("acc_cm", "comp_cm", "comp_ratio_pct", "mesh_depth_l1_cm", "depth_l1_cm", "psnr_db")
+
+
 def table_row(name, m):
     """The paper's Table 1 row for one scene: accuracy, completion, ratio, depth L1 (the
     meshes'), then the held-out views' depth L1 and PSNR."""
-    keys = ("acc_cm", "comp_cm", "comp_ratio_pct", "mesh_depth_l1_cm", "depth_l1_cm", "psnr_db")
-    cols = [k for k in keys if k in m]
+    cols = [k for k in TABLE_KEYS if k in m]
     header = f"  {'scene':<10}" + "".join(f"{k:>17}" for k in cols)
     row = f"  {name:<10}" + "".join(f"{m[k]:>17.3f}" for k in cols)
     return header + "\n" + row
@@ -317,15 +319,15 @@ INPUT_FIELDS = ("frames", "stride", "downscale", "crop_edge", "tr")  # Config's,
 
 
 def read_tum(path, stamps, tolerance=0.005):
-    """Camera-to-world poses (N, 4, 4) at the N stamps from a TUM trajectory file, NaN where it
-    has no line within tolerance (s) of a stamp."""
+    """Camera-to-world poses (N, 4, 4) at the N stamps (numbers, or their text) from a TUM
+    trajectory file, NaN where it has no line within tolerance (s) of a stamp."""
     try:
         rows = np.atleast_2d(np.loadtxt(path, comments="#"))
     except (OSError, ValueError) as e:
         raise dfslam.InputError(f"{path}: not a TUM trajectory ({e})") from None
     need(rows.shape[1] == 8, f"{path}: {rows.shape[1]} columns, a TUM trajectory has 8")
     poses = np.full((len(stamps), 4, 4), np.nan)
-    for n, t in enumerate(stamps):
+    for n, t in enumerate(np.asarray(stamps, dtype=float)):
         k = np.abs(rows[:, 0] - t).argmin()
         if abs(rows[k, 0] - t) <= tolerance:
             poses[n] = np.eye(4)
@@ -421,7 +423,8 @@ def main(argv=None):
     name = os.path.basename(os.path.normpath(metrics["scene"]))
     if "ate_rmse_cm" in metrics and args.traj:
         print(f"  {name}: ATE RMSE {metrics['ate_rmse_cm']:.3f} cm ({args.traj})")
-    print(table_row(name, metrics))
+    if any(k in metrics for k in TABLE_KEYS):
+        print(table_row(name, metrics))
     if "blend_ate_rmse_cm" in metrics:
         print(f"  ours, traj_blend.txt: ATE RMSE {metrics['blend_ate_rmse_cm']:.3f} cm "
               f"(traj_est.txt: {metrics['ate_rmse_cm']:.3f})")

@@ -28,7 +28,7 @@ import dfslam  # noqa: E402  (dfslam.py sits one folder up)
 class LMConfig:
     # -- ours: tracking (data/lm_tracker.py)
     tracker: str = "lm"  # ours: Levenberg-Marquardt; "adam": dfslam.py's, with the warm-up below
-    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame, each ~2 Adam iterations' time
+    lm_iters: int = 3  # ours: Levenberg-Marquardt steps a frame (a step's time: README, Table 5)
     lm_damping: float = 1e-3  # ours: Marquardt's first damping; x10 on a refused step, /10 kept
     lm_tol: float = 1e-5  # ours: Levenberg-Marquardt stops once a step is this small (m, rad)
     lm_max_trans: float = 0.05  # ours: a longer step is shortened to move 5 cm (a fixed cap)

@@ -63,7 +63,10 @@ CPU_CONFIG = {
     "map_iters_first": 60,
     "map_window": 8,
 }
-CPU_TOOLS = {"evaluate": {"mesh_voxel": 0.02}}  # the settings of the tools in data/
+# The settings of the tools in data/: Table 1's depth L1 from 100 views of 100 x 100 pixels at
+# focal 60 (the authors' field of view at a hundredth of their pixels).
+CPU_TOOLS = {"evaluate": {"mesh_voxel": 0.02, "depth_views": 100, "depth_view_size": 100,
+                          "depth_view_focal": 60.0}}
 
 PHOTOS = (  # scikit-image's bundled photographs
     "astronaut",

@@ -16,16 +16,16 @@ world). What it does:
   optional "distortion": [k1, k2, p1, p2, k3], "bound"}) or from the flags;
 - freiburg1 / freiburg2 colour is undistorted (OpenCV's k1 k2 p1 p2 k3 model; depth is left as
   TUM registered it, as the peers do); the RGB timestamps go to timestamps.txt, so dfslam's
-  traj_est.txt pairs with groundtruth.txt in `evo_ape tum`. TUM's own advice for its registered
+  traj_est.txt pairs with groundtruth.txt in `evo_ape tum`. TUM also advises, for its registered
   depth, the ROS default camera without undistortion (`--camera 525 525 319.5 239.5 --distortion
-  0 0 0 0 0`), measured on fr1/rpy (README's settings, ATE of traj_est.txt): frames 0-120 2.44 /
-  2.85 cm at seeds 0 / 1 against 3.16 / 2.69, frames 361-481 2.45 against 1.40; so not the default;
+  0 0 0 0 0`); that is not the default here, since the authors' configs use the calibration;
 - with ground truth and no bound given, the bound is the box the whole sequence's measured
   surface fills at the ground-truth poses (surface_bound), as the authors set one by hand per
   sequence; without ground truth none is written and dfslam.py estimates one from frame 0, which
   a camera that turns away soon leaves (fr1/rpy: 64 % of frame 36's surface lies outside it);
 - scene.json gets the camera and the paper's TUM settings (15 tracking / 30 mapping iterations),
-  the authors' where the paper is silent, per sequence where they differ (the SDF-centre weight);
+  the authors' where the paper is silent, per camera where they differ (the SDF-centre weight of
+  the authors' one config for that camera's recordings);
   our data/lm_tracker.py can weigh rays by the Kinect's depth noise (--depth-noise 0.0012 0.0019
   0.4), not on by default.
 
@@ -58,7 +58,9 @@ CAMERAS = {
 }
 
 # The paper's TUM iterations; the rest from the authors' configs (lr_R 0.0025 on a quaternion is
-# about 0.005 rad); their SDF-centre weight differs per sequence: fr1 6000, fr2 250, fr3 2000.
+# about 0.005 rad). Their SDF-centre weight differs per sequence (freiburg1_desk 6000, freiburg2_xyz
+# 250, freiburg3_office 2000, their three configs); here it is keyed by camera, so every freiburg1
+# recording gets fr1/desk's 6000, and so on.
 CONFIG = dict(
     track_iters=15,
     map_iters=30,
