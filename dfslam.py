@@ -10,17 +10,18 @@ code runs it: factor grids (multi-level basis grids tiled over the scene x a coe
 for geometry and for appearance), the decoders, TSDF-to-weight conversion, depth and
 feature-integration colour rendering, the four losses, constant-velocity tracking by Adam,
 windowed keyframe mapping with joint pose refinement. Where this file departs from both the
-paper and the authors' code (the pose's variables, the ranked window, the SDF bands' means,
-the untracked-frame rule, a faster CPU lookup with the same values, ...), the README's
-"Departures" table lists each with its reason. Then what the command needs: the scene reader
-(one layout: data/prepare_*.py convert other datasets), the run's trajectory, metrics and map,
-and the command line.
+paper and the authors' code (the ranked window, the SDF bands' means, the untracked-frame rule,
+a faster CPU lookup with the same values, ...; and, as an option, a twist for the pose's
+variables), the README's "Departures" table lists each with its reason. Then what the command
+needs: the scene reader (one layout: data/prepare_*.py convert other datasets), the run's
+trajectory, metrics and map, and the command line.
 Beside it in data/, each plugging into this file's loop or reading a run's folder through its
 functions: our additions that change results (data/lm_tracker.py: Levenberg-Marquardt tracking,
 depth-noise weights, a warm-up; data/blend.py: a trajectory from the refined keyframes), the
 mesh and the re-rendered views (data/reconstruct.py), the figures (data/figures.py), the
 evaluation that runs them (data/evaluate.py), the benchmark.
-Left out: the authors' two processes (they strictly alternate: one loop is the same algorithm),
+Left out: the authors' two processes (`DF_SLAM.run` in their src/DF_SLAM.py; the handshakes in
+`Tracker.run` and `Mapper.run` make them strictly alternate: one loop is the same algorithm),
 a GUI, custom CUDA.
 
 Shapes: R rays, S samples per ray, C feature channels, P points, B frames, H x W image. K is the
@@ -187,9 +188,10 @@ class Config:
 # $\xi = (\rho, \phi) \in \mathbb{R}^6$ applied on the right, $\mathbf{T} = \mathbf{T}_0
 # \exp(\xi^\wedge)$, started at zero, which moves the pose in the camera's own axes. Which
 # axes matters to Adam, whose early steps are about its rate along each variable whatever the
-# gradient's size: a 2.5 cm move that lies 1.8 cm along its largest world axis but 2.2 cm along
-# its largest camera axis (frame 1 of the harder room 1) is within reach of ten 2 mm steps in the
-# first and not the second (the README measures both).
+# gradient's size (Kingma and Ba, ICLR 2015, Sec. 2.1): a 2.5 cm move that lies 1.8 cm along its
+# largest world axis but 2.2 cm along its largest camera axis (frames 0-1 of
+# `data/hard1/traj.txt`) is within reach of ten 2 mm steps in the first and not the second (the
+# README measures both).
 #
 # A pixel $(u, v)$ casts a ray from the camera centre $\mathbf{o}$ along $\mathbf{d}$, and the
 # paper's samples on it are
@@ -251,7 +253,7 @@ def se3_exp(xi):
 # %%
 def quaternion_to_rotation(q):
     """Rotations (..., 3, 3) of quaternions q (..., 4) = (w, x, y, z), normalised first (as the
-    authors' pytorch3d: any nonzero q is a rotation)."""
+    authors' `cam_pose_to_matrix`, src/common.py, by pytorch3d: any nonzero q is a rotation)."""
     w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
     rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
             [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
@@ -262,7 +264,7 @@ def quaternion_to_rotation(q):
 def rotation_to_quaternion(R):
     """Unit quaternions (..., 4) = (w, x, y, z) of rotations R (..., 3, 3): of the four ways to
     read one off R, the best conditioned, whose largest component comes out positive (as the
-    authors' pytorch3d 0.7.1)."""
+    authors' `matrix_to_cam_pose`, src/common.py, by pytorch3d 0.7.1: their environment.yaml)."""
     m = R.unbind(-1)
     m = [c.unbind(-1) for c in m]  # m[j][i] = R[i, j]
     (r00, r10, r20), (r01, r11, r21), (r02, r12, r22) = m
@@ -312,7 +314,7 @@ def pose_variables(T0, pose_vars, lr_trans, lr_rot, trainable=True):
 def orthonormalize(T):
     """T (..., 4, 4) with its rotation replaced by the nearest one, U V^T: float32 products of
     poses drift off SO(3), compounding along a sequence (the authors' quaternions are normalised
-    when made matrices)."""
+    when made matrices, by `cam_pose_to_matrix`)."""
     U, _, Vh = torch.linalg.svd(T[..., :3, :3])
     top = torch.cat([U @ Vh, T[..., :3, 3:]], -1)  # (..., 3, 4)
     return torch.cat([top, T[..., 3:, :]], -2)  # (..., 4, 4)
@@ -338,10 +340,11 @@ def pixel_rays(uv, K, c2w):
 
 
 # %% [markdown]
-# Where the $N$ samples lie follows the authors: 32 spread evenly over $[0, 1.2\,D]$ and 8 over
-# $D \pm 1.5\,tr$, around the *measured* depth $D$, each jittered within its interval. Pixels
-# are drawn uniformly, with replacement: tracking's among those with depth, mapping's over the
-# whole image (a ray without depth is sampled otherwise: "Rays without depth", Sec. 3.2).
+# Where the $N$ samples lie follows the authors (`FactorFields.sample_point`): 32 spread evenly
+# over $[0, 1.2\,D]$ and 8 over $D \pm 1.5\,tr$, around the *measured* depth $D$, each jittered
+# within its interval. Pixels are drawn uniformly, with replacement: tracking's among those with
+# depth, mapping's over the whole image (a ray without depth is sampled otherwise: the cell
+# "Rays without depth", after Sec. 3.2's).
 
 
 # %%
@@ -350,9 +353,9 @@ def sample_pixels(valid, n, valid_frac, gen, edge=0):
     px clear of the border: the first valid ones among enough uniform candidates that a
     shortfall (the loss skips such rays) is vanishingly rare at valid_frac.
 
-    Why candidates and not torch.multinomial over the valid pixels: at 20 keyframes of
-    1200 x 680 the multinomial cost 69-70 ms an iteration, this draw 0.35 ms. Its shapes are
-    fixed, so it never waits for the host either."""
+    Why candidates and not torch.multinomial over the valid pixels: the multinomial reads
+    every pixel of every frame (B H W), this draw (2 n + 32) / valid_frac candidates a frame. Its
+    shapes are fixed, so it never waits for the host either."""
     B, H, W = valid.shape
     dev = valid.device
 
@@ -433,15 +436,17 @@ def sample_pdf(bins, weights, n, gen):
 # $$
 #
 # Geometry ($g$) and appearance ($a$) have a set each: geometry settles sooner than colour, and one
-# shared set lets the colour loss overwrite it (the `--shared-grids true` ablation). The basis $b$
-# comes from six levels of grids $B^l$ of linearly rising resolution, 18 channels in all; the
-# coefficient $c$ from one coarse grid $C$ of 18 channels over the scene's bound.
+# shared set lets the colour loss overwrite it (the paper's reason, Sec. 3.1; the
+# `--shared-grids true` ablation). The basis $b$ comes from six levels of grids $B^l$ of linearly
+# rising resolution, 18 channels in all; the coefficient $c$ from one coarse grid $C$ of 18
+# channels over the scene's bound.
 #
 # Sizes: the paper's formula for the basis resolution has no reading in metres, so the authors'
-# code fixes a budget of parameters instead. The coefficient grid takes about $32^3$ cells, spread
-# by the bound's aspect; the basis grids share the rest, keeping the linear rise. The coefficients
-# start as a constant, the basis as the authors' separable cosine atoms. With 4 or 2 channels a
-# level, their formula gives $p = 2$ cosines an axis: the constant, and
+# code fixes a budget of parameters instead (`FactorFields.setup_params`). The coefficient grid
+# takes about $32^3$ cells, spread by the bound's aspect; the basis grids share the rest, keeping
+# the linear rise. The coefficients start as a constant, the basis as the authors' separable
+# cosine atoms (`init_coef`, `init_basis` and `dct_dict` in their model/FactorFields.py). With 4
+# or 2 channels a level, their formula gives $p = 2$ cosines an axis: the constant, and
 # $\cos(n\pi/2) = 1, 0, -1, 0$, which repeats every 4 cells (four samples a period: not smooth).
 # The 4 channels take 3-D atoms 0, 2, 4, 6 of the 8 (the 2 channels 0 and 4): the constant, and
 # that wave along the grid's H axis, its D axis, and both; none varies along W, which
@@ -463,10 +468,10 @@ def basis_resolutions(dims, resos, n_basis_params):
 
 
 def dct_atoms(channels, reso):
-    """The authors' basis init -> (1, C, R, R, R) over (D, H, W): `channels` of the p^3
-    separable atoms, products of cos(n k pi / p) along each axis (mean-free for k > 0, unit
-    norm). p = 2 up to 7 channels, so the one non-constant 1-D atom is cos(n pi / 2) = 1, 0, -1,
-    0, repeating every 4 cells. A zero basis would leave the coefficients without a gradient
+    """The authors' basis init (`dct_dict`) -> (1, C, R, R, R) over (D, H, W): `channels` of
+    the p^3 separable atoms, products of cos(n k pi / p) along each axis (mean-free for k > 0,
+    unit norm). p = 2 up to 7 channels, so the one non-constant 1-D atom is cos(n pi / 2) = 1,
+    0, -1, 0, repeating every 4 cells. A zero basis would leave the coefficients without a gradient
     until the basis moved; the atoms give both factors one from the first step."""
     p = int(channels ** (1 / 3) + 1)  # 1-D atoms per axis
     n = torch.arange(reso)
@@ -491,11 +496,11 @@ def dct_atoms(channels, reso):
 # %% [markdown]
 # ### Tiling: how a fixed budget reaches fine cells
 #
-# The paper does not describe this step: it is the authors' code, taken from Factor Fields (which
-# the paper cites, with TensoRF, as the inspiration for its dictionary factors). A basis level is
-# not stretched over the room; it is tiled. Level $l$ repeats every $P_l$ metres, and a point
-# reads it at its position inside its tile, counted from $x_{min}$, the bound's lower corner (its
-# smallest x, y and z):
+# The paper does not describe this step: it is the authors' code (`grid_mapping`, `get_basis`),
+# taken from Factor Fields (which the paper cites, with TensoRF, as the inspiration for its
+# dictionary factors). A basis level is not stretched over the room; it is tiled. Level $l$
+# repeats every $P_l$ metres, and a point reads it at its position inside its tile, counted from
+# $x_{min}$, the bound's lower corner (its smallest x, y and z):
 #
 # $$
 # b^l(x) = B^l\left(\frac{(x - x_{min}) \;\mathrm{mod}\; P_l}{P_l}\right)
@@ -503,21 +508,22 @@ def dct_atoms(channels, reso):
 #
 # so the basis grids hold a dictionary of local patterns, reused in every tile, and what differs
 # from place to place is carried by the coefficient grid, whose cells cover the bound once. What
-# keeps the model's size fixed whatever the scene's (the paper's Fig. 7) is the budget; what
-# tiling buys is how fine its cells get for that budget. The periods are set from $M$, the
-# bound's largest extent: a larger bound makes every tile and every cell larger in proportion,
-# each level repeats as many times across it whatever its size (the coarsest geometry level about
-# once: its period is a little more than $M$), and the finest geometry level keeps
-# about $M / 384$ metres a cell ($M / 768$ for appearance): 1 cm across a 3.8 m room, 10 cm across
-# a 40 m cube. At the authors' room0 bound ($M = 11.8$ m) that level is a grid of 99 nodes
-# repeating every $M \cdot 99 / 384 = 3.0$ m, cells of 3.1 cm; a dense 18-channel grid of
-# $M / 384$ cells over the same bound would hold $4.3 \cdot 10^8$ parameters, about 80 times the
-# geometry's budget. The price of a fixed size is resolution, which falls as the scene grows.
+# keeps the model's size fixed whatever the scene's (the paper's Fig. 7) is the budget; what tiling
+# buys is how fine its cells get for that budget. The periods are set from $M$, the bound's largest
+# extent: a larger bound makes every tile and every cell larger in proportion, each level repeats as
+# many times across it whatever its size (the coarsest geometry level about once: its period is a
+# little more than $M$), and the finest geometry level keeps about $M / 384$ metres a cell
+# ($M / 768$ for appearance): 1 cm across a 3.8 m room, 10 cm across a 40 m cube. At the authors'
+# room0 bound (configs/Replica/room0.yaml, $M = 11.8$ m) that level is a grid of 99 nodes repeating
+# every $M \cdot 99 / 384 = 3.0$ m, cells of 3.1 cm; a dense 18-channel grid of $M / 384$ cells over
+# the same bound would hold $4.3 \cdot 10^8$ parameters, about 80 times the geometry's budget. The
+# price of a fixed size is resolution, which falls as the scene grows.
 #
 # Tiles do not join smoothly. The map jumps from 1 back to 0 at every tile border, and a basis
 # grid's two end faces hold different values (its cosine atoms already do: 1, 0, -1, 0, ...), so
-# $b(x)$, and with it $f$ and $s$, jump there (a test measures it); the SDF's normals, the pose
-# gradients and the mesh all see the seams, which the factor-grid figure draws dashed.
+# $b(x)$, and with it $f$ and $s$, jump there (a test measures $b$'s jump); so the SDF's normals,
+# the pose gradients and the mesh can all meet a seam, which the factor-grid figure draws dashed
+# (`mark_tiles` in data/figures.py).
 
 
 # %%
@@ -536,8 +542,9 @@ def trilinear(grid, t, align_corners):
 
 
 def periodic_coords(x, origin, period):
-    """The authors' sawtooth map to [0, 1)^3 in each point's tile (P, 3): one small grid read
-    again in every tile, which is how a fixed budget reaches cells of about M / 384."""
+    """The authors' sawtooth map (`grid_mapping`) to [0, 1)^3 in each point's tile (P, 3): one
+    small grid read again in every tile, which is how a fixed budget reaches cells of about
+    M / 384."""
     return torch.remainder(x - origin, period) / period
 
 
@@ -584,19 +591,21 @@ class FactorGrids(nn.Module):
 # $$
 #
 # The geometry decoder turns a geometry feature into a truncated signed distance. Here $s$ is in
-# units of $tr$, as in the authors' code (after ESLAM): $s = 1$ is $tr = 6$ cm or more in front
-# of a surface, $s = 0$ on it, $s < 0$ behind it. The paper's Eq. (9)-(10) write it in metres,
-# $(s - tr)^2$ and $(s + z - D)^2$; this file follows the code, a departure the README lists,
-# because Eq. (2)'s $\beta = 10$ works only on that scale: with $s$ in metres, $\sigma(-10 s)$
-# stays within 0.35-0.65 across the band $|s| < tr$, an opacity above 0.97 at every sample of
-# it, so no sample near a surface would be empty.
+# units of $tr$, as in the authors' code (their `sdf_losses` compare $z + s\,tr$ with $D$, after
+# ESLAM): $s = 1$ is $tr = 6$ cm or more in front of a surface, $s = 0$ on it, $s < 0$ behind
+# it. The paper's Eq. (9)-(10) write it in metres, $(s - tr)^2$ and $(s + z - D)^2$; this file
+# follows the code, a departure the README lists, because Eq. (2)'s $\beta = 10$ works only on
+# that scale: with $s$ in metres, $\sigma(-10 s)$ stays within 0.35-0.65 across the band
+# $|s| < tr$, an opacity above 0.97 at every sample of it, so no sample near a surface would be
+# empty.
 # Eq. (9)-(10) then compare $s$ with 1 and $s\,tr$ with a distance in metres.
 #
 # How many layers: the paper's "single-layer MLP with 64 channels in the hidden layer" (geometry)
-# and "two-layer MLP with 128 channels" (colour) count linear layers, as the authors' configs do:
-# their geometry decoder (`num_layers: 1, hidden_dim: 64`) is one bias-free linear layer
-# 18 $\to$ 1, its 64 unused; their colour decoder two, 18 $\to$ 128, GELU, 128 $\to$ 3
-# without a bias, sigmoid, which is $\mathrm{MLP}_a$ here. Both are the defaults. Read the other
+# and "two-layer MLP with 128 channels" (colour) count linear layers, as the authors' configs do
+# (DF_SLAM.yaml): their geometry decoder (`num_layers: 1, hidden_dim: 64`, an `MLPMixer` in
+# model/FactorFields.py) is one bias-free linear layer 18 $\to$ 1, its 64 unused; their colour
+# decoder (`MLPRender_Fea`) two, 18 $\to$ 128, GELU, 128 $\to$ 3 without a bias, sigmoid, which
+# is $\mathrm{MLP}_a$ here. Both are the defaults. Read the other
 # way, the words give a hidden layer of 64: `--geo-hidden 64` (18 $\to$ 64, GELU, $\to$ 1; the
 # GELU is ours, taken from the colour decoder; the README measures the two).
 
@@ -684,12 +693,13 @@ class SceneModel(nn.Module):
 #
 # Where the weight gathers: not at the zero crossing, but in front of it. With $\beta = 10$ the
 # opacity is 0.065 at $s = 0.5$, 0.38 at $s = 0.3$, 0.70 at $s = 0.2$ and 0.99 at $s = 0$, so a
-# ray's transmittance is mostly spent while $s$ falls from 0.3 to 0.1, that is 0.6 to 1.8 cm
-# ($tr = 6$ cm) before the surface, and its weight peaks there (where exactly depends on the
-# samples' spacing). Eq. (4)'s depth inherits that bias. The losses then pull against each
-# other: Eq. (10) puts $s$'s zero on the measured depth $D$, while Eq. (8) wants
-# $\sum_i w_i z_i = D$, which needs the zero 1-2 cm behind $D$. The fit settles between the two;
-# the README's ray figure shows where, on data/tiny.
+# ray's transmittance is spent before $s$ reaches 0, centimetres ($tr = 6$ cm) before the
+# surface, and its weight peaks there. How far before depends on the samples' spacing: the
+# opacity is a sample's, not a length's, so denser samples spend it sooner. Eq. (4)'s depth
+# inherits that bias. The losses then pull against each other: Eq. (10) puts $s$'s zero on the
+# measured depth $D$, while Eq. (8) wants $\sum_i w_i z_i = D$, which needs the zero as far
+# behind $D$ as that bias. The fit settles between the two; the README's ray figure shows where,
+# on data/tiny.
 
 
 # %%
@@ -699,8 +709,8 @@ def opacity(sdf, beta):
 
 
 def transmittance(alpha):
-    """prod_{j<i} (1 - alpha_j) along each ray (R, S) -> (R, S); the authors' 1e-10 keeps it
-    from reaching 0."""
+    """prod_{j<i} (1 - alpha_j) along each ray (R, S) -> (R, S); the authors' 1e-10 (their
+    `FactorFields.run_network`) keeps it from reaching 0."""
     trans = torch.cumprod(1 - alpha + 1e-10, -1)  # prod over j <= i
     ones = torch.ones_like(trans[:, :1])
     return torch.cat([ones, trans[:, :-1]], -1)  # over j < i
@@ -736,11 +746,11 @@ def render_depth(weights, z_vals):
 # of it, a gap of $(1 - \sum_i w_i) W_2 b_1$ (a test shows both, on bias-free decoders). The real
 # decoder has all three, so they differ. The paper's Fig. 8 shows the integrated feature rendering
 # colour as well, 60 % faster (its Table 6 gives the ablation's reconstruction, Tables 7-8 its
-# tracking); `--volume-rendering true` runs the other. As in the authors' Replica configs, the
-# colour loss does not reach the weights by default ($w$ is detached in Eq. (5)), so colour cannot
-# bend the geometry (with separate grids: `--shared-grids true` lets it); their TUM and ScanNet
-# configs let it (`weight_c_requires_grad: True`), and so do the scenes this repository's converters
-# write.
+# tracking); `--volume-rendering true` runs the other. As in the authors' Replica configs
+# (DF_SLAM.yaml, `weight_c_requires_grad: False`), the colour loss does not reach the weights by
+# default ($w$ is detached in Eq. (5)), so colour cannot bend the geometry (with separate grids:
+# `--shared-grids true` lets it); their TUM and ScanNet configs let it (tum.yaml, scannet.yaml:
+# `weight_c_requires_grad: True`), and so do the scenes this repository's converters write.
 
 
 # %%
@@ -789,19 +799,21 @@ def composite(color_decoder, sdf, f_a, z_vals, *, beta, detach_color_weights,
 # ### Rays without depth
 #
 # Eq. (7) is a mean over all the rays $R$; only Eq. (8)-(10) need a measured depth. So mapping draws
-# its pixels over the whole image, with depth or without, as the authors' mapper does, and samples a
-# ray without depth as they do: `n_strat` depths evenly from the camera to where the ray leaves the
+# its pixels over the whole image, with depth or without, as the authors' mapper does
+# (`Mapper.optimize_mapping`), and samples a ray without depth as they do
+# (`FactorFields.sample_point`): `n_strat` depths evenly from the camera to where the ray leaves the
 # bound, jittered, then `n_surf` more drawn by the weights of Eq. (3) that the map gives those
 # (NeRF's hierarchical sampling), so that they gather where the map already holds a surface. Such a
 # ray reaches the colour term alone (its samples lie nowhere near a measured depth, so Eq. (8)-(10)
 # have nothing to compare them with). Tracking draws its $R_t$ pixels among those with depth; the
 # authors' tracker (`Tracker.optimize_tracking`) draws them over the image and drops those without,
 # so it keeps fewer of its 2000. Only the sample *depths* are placed without a gradient, as the
-# authors' sampler runs under `no_grad`; the points $\mathbf{o} + z_i \mathbf{d}$ still move with
-# the window's poses, so through the colour term such a ray sends gradients to those poses, the
-# appearance grids and the colour decoder, and to the geometry where colour weights are attached
-# (a test checks both). Two slips of their sampler are not copied: it reads those points' TSDF at
-# coordinates normalised twice, and it inverts a CDF it never normalises.
+# authors' sampler runs that branch under `no_grad`; the points $\mathbf{o} + z_i \mathbf{d}$ still
+# move with the window's poses, so through the colour term such a ray sends gradients to those
+# poses, the appearance grids and the colour decoder, and to the geometry where colour weights are
+# attached (a test checks both). Two slips of their sampler are not copied: it reads those points'
+# TSDF at coordinates normalised twice (`normalize_3d_coordinate`, then `get_coding` again), and it
+# inverts a CDF it never normalises (`sample_pdf` in their src/common.py).
 
 
 # %%
@@ -839,7 +851,7 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen, holes=False):
     )
 
     no_depth = depth_m <= 0
-    if holes and no_depth.any():  # the host counts them and indexes by them: 4 waits a call
+    if holes and no_depth.any():  # the host counts them and indexes by them: it waits
         z_vals[no_depth] = sample_z_without_depth(
             model,
             rays_o[no_depth],
@@ -900,12 +912,12 @@ def render_pixels(model, cfg, rays_o, rays_d, depth_m, gen, holes=False):
 #
 # What the code averages (`ray_mean`): each SDF term is a mean over a ray's samples in its band,
 # then over the rays, as the paper writes it (the authors take one flat mean over all the batch's
-# samples). Two departures from the formulas, both forced by the split into bands: Eq. (10) is
-# two terms, the centre band and the tail, each with its own weight (the authors', "following
-# ESLAM"), so each takes its own per-ray mean where the paper has one over $P^t_r$; and each term
-# divides by the rays that have a sample in its band, not by $|R_{vd}|$, so that a ray with no
-# sample there (a centre band of $\pm 0.4\,tr$ can miss a ray's jittered samples) does not dilute
-# the rest.
+# samples: `sdf_losses` in their Tracker.py and Mapper.py). Two departures from the formulas, both
+# forced by the split into bands: Eq. (10) is two terms, the centre band and the tail, each with its
+# own weight (the authors', and the paper's "following ESLAM", Sec. 3.3), so each takes its own
+# per-ray mean where the paper has one over $P^t_r$; and each term divides by the rays that have a
+# sample in its band, not by $|R_{vd}|$, so that a ray with no sample there (a centre band of
+# $\pm 0.4\,tr$ can miss a ray's jittered samples) does not dilute the rest.
 #
 # Units, for reading `Config`'s weights: Eq. (9)'s $(s - 1)^2$ has none (the paper's
 # $(s - tr)^2 / tr^2$), Eq. (10)'s residual is in metres, so its square is of the order of
@@ -967,8 +979,8 @@ def loss_terms(rgb, depth, sdf, z_vals, rgb_m, depth_m, seen, geo, *, tr, centre
 # surface point lies outside the bound is skipped by every term; a ray without depth reaches the
 # colour term alone, and only in mapping (tracking never draws one). While tracking, a ray whose
 # depth error exceeds 10 times the median, taken over the rays with depth inside the bound,
-# skips the depth and SDF terms (the authors' rule against occlusions and holes in the map);
-# mapping keeps every ray.
+# skips the depth and SDF terms (the authors' rule, in `Tracker.optimize_tracking`); mapping
+# keeps every ray.
 
 
 # %%
@@ -1027,8 +1039,8 @@ def frame_loss(model, cfg, K, uv, c2w, rgb_m, depth_m, gen, *, weights, outlier,
 # $\mathbf{T}_{i-1} \mathbf{T}_{i-2}^{-1}$ is the last motion, a rigid motion in the world frame,
 # and applying it once more gives a rigid motion again. Extrapolating the matrices' entries,
 # $2\mathbf{T}_{i-1} - \mathbf{T}_{i-2}$, leaves $SE(3)$: its rotation block shears and scales
-# (the authors extrapolate quaternions and translations linearly, which is close for small
-# motions). Composition is exact for motion at constant velocity, which a test checks.
+# (the authors extrapolate quaternions and translations linearly, `Tracker.run`, which is close
+# for small motions). Composition is exact for motion at constant velocity, which a test checks.
 #
 # Until two poses exist there is no velocity: frame 1 starts from frame 0's pose.
 
@@ -1068,11 +1080,12 @@ def untracked(bound, cfg, K, depth, T):
 
 # %% [markdown]
 # Tracking proper (Sec. 3.3): the map is frozen and only the pose moves. Each of `track_iters`
-# iterations draws $R_t = 2000$ fresh pixels clear of the image border, evaluates Eq. (11) with the
-# tracking weights, and takes an Adam step; the pose kept is the one with the lowest loss seen, not
-# the last (as the authors' `Tracker.run`; each loss is that iteration's own batch of pixels, so
-# two losses compare different rays). The optimiser, its betas, rates and variables (a quaternion
-# and a world translation: the preliminaries) are the authors'. `slam` takes the tracker as a
+# iterations draws $R_t = 2000$ fresh pixels with depth, clear of the image border, evaluates
+# Eq. (11) with the tracking weights, and takes an Adam step; the pose kept is the one with the
+# lowest loss seen, not the last (as the authors' `Tracker.run`; each loss is that iteration's own
+# batch of pixels, so two losses compare different rays). The optimiser, its betas, rates and
+# variables (a quaternion and a world translation: the preliminaries) are the authors'
+# (`Tracker.run`). `slam` takes the tracker as a
 # parameter: any function called as `track` is (`data/lm_tracker.py` has ours).
 
 
@@ -1146,10 +1159,12 @@ def track(model, cfg, K, colour, depth, T_init, gen, n=0):
 # window holds at most $|W|$ frames, as the paper has it: $|W| - 2$ co-visible earlier keyframes,
 # the last keyframe, and the current frame; $R_m = 4000$ rays are spread evenly over them. Which
 # keyframes count as co-visible is this file's reading: the $|W| - 2$ that see most of what the
-# current frame sees, ranked. The authors' code draws them at random instead: with its $|W| = 20$,
-# up to 19 among the keyframes that overlap the current frame at all (Replica's `'overlap'`) or
-# among all of them (TUM and ScanNet: `'global'`), plus the last two keyframes and the current
-# frame. The README lists this as a departure.
+# current frame sees, ranked. The authors' code draws them at random instead
+# (`Mapper.optimize_mapping`, `keyframe_selection_method` in their configs): with its $|W| = 20$,
+# up to 19 among the keyframes that overlap the current frame at all (Replica's `'overlap'`,
+# `keyframe_selection_overlap`) or among all of them (TUM and ScanNet: `'global'`,
+# `random_select`), plus the last two keyframes and the current frame. The README lists this as a
+# departure.
 #
 # Why rank by co-visibility and not take the latest keyframes: mapping must correct the map where
 # the current frame looks, and the frames that pin those surfaces are the ones that saw them,
@@ -1246,12 +1261,14 @@ def choose_window(cfg, K, keyframes, frame, gen):
 # %% [markdown]
 # ### Mapping: one window, optimised jointly
 #
-# The first frame fixes the world: its pose is held and the map alone is fitted, for 1000
-# iterations (the authors'). Each later window runs Eq. (11) with the mapping weights for
-# `map_iters` iterations, with a fresh Adam whose rates differ for grids, decoders and poses. Once
-# more than four keyframes exist, every window pose but the oldest moves with the map (joint
-# refinement); the refined poses are written back into the keyframes, where later windows start
-# from them.
+# The first frame fixes the world: its pose is held and the map alone is fitted, for 1000 iterations
+# (the authors' `iters_first`, DF_SLAM.yaml). Each later window runs Eq. (11) with the mapping
+# weights for `map_iters` iterations, with a fresh Adam whose rates differ for grids, decoders and
+# poses (as the authors' `Mapper.optimize_mapping`). Once more than four keyframes exist, every
+# window pose but the oldest moves with the map (joint refinement, from the 6th keyframe on as the
+# authors' `Mapper.run`; the paper's Sec. 3.3 has it "every k frames": a departure the README
+# lists); the refined poses are written back into the keyframes, where later windows start from
+# them.
 
 
 # %%
@@ -1331,7 +1348,8 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
 #
 # Sec. 3.3 as one generator: track every frame from its constant-velocity guess, map every
 # `map_every`-th and the last over its window, and report a `Step` a frame. The authors run
-# tracking and mapping in two processes that strictly alternate; one loop is the same algorithm.
+# tracking and mapping in two processes (`DF_SLAM.run`) that strictly alternate (the waits in
+# `Tracker.run` and `Mapper.run`); one loop is the same algorithm.
 # Timing, printing and files are `run`'s, further down.
 
 
@@ -1393,12 +1411,12 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker=track
 # %% [markdown]
 # ## Speed on a CPU: the stacked-slice lookup
 #
-# Not part of the paper. A CPU's 3-D `grid_sample` is not vectorised, its 2-D one is: stacking a
-# grid's z-slices into one tall image and blending two bilinear lookups along z gives the same
-# values (a test), faster: 2.9 x a tracking and 2.1 x a mapping iteration against `trilinear` at
-# the paper's settings (10 keyframes; a 2-core Xeon, an earlier build, side by side). The
-# README's Table 5 gives this build's times with it (5 keyframes, another machine). `run` hands
-# it to the model on a CPU; the method above uses `trilinear`.
+# Not part of the paper. A CPU's 3-D `grid_sample` is not vectorised, its 2-D one is (PyTorch:
+# `grid_sampler_3d_cpu_impl` in aten/src/ATen/native/GridSampler.cpp is a scalar loop, the 2-D
+# kernel in native/cpu/GridSamplerKernel.cpp is vectorised): stacking a grid's z-slices into one
+# tall image and blending two bilinear lookups along z gives the same values (a test), faster.
+# The README's Table 5 gives this build's times with it (5 keyframes). `run` hands it to the model
+# on a CPU; the method above uses `trilinear`.
 
 
 # %%
@@ -1409,7 +1427,8 @@ def trilinear_stacked(grid, t, align_corners, split):
     along z. Points go in `split` batches, which the sampler runs on parallel threads: a fixed
     split, not the thread count, keeps the float sums the same on any machine. Splits 2, 4 and
     8 cost the same on 2 cores; 16 made mapping 17-33 % slower (the grids' gradient is summed
-    over the batches). The default, 8, leaves threads to use on a larger machine."""
+    over the batches; data/benchmark.py --lookup-split N measures it). The default, 8, leaves
+    threads to use on a larger machine."""
     _, C, n_z, n_y, n_x = grid.shape  # (1, C, D, H, W)
     n = t.new_tensor([n_x, n_y, n_z])  # CPU only: no host-to-device copy
 
@@ -1455,7 +1474,7 @@ def cpu_lookup(split):
 
 
 # %%
-REPLICA_CAMERA = dict(  # NICE-SLAM's Replica renders
+REPLICA_CAMERA = dict(  # NICE-SLAM's Replica renders (the authors' configs/Replica/replica.yaml)
     H=680,
     W=1200,
     fx=600.0,
@@ -1743,9 +1762,10 @@ STEPS_HEADER = "# frame track_loss track_ms map_loss map_ms dist_cm\n"
 #
 # `run` is the loop with what a user needs around it: the device, the model, a line printed a
 # frame, and `traj_est.txt` and `steps.txt` written frame by frame, so that an interrupted run
-# keeps what it did. The trajectory is the authors' evaluated one: each frame as tracked, a
-# keyframe's pose after its own window (later windows refine the keyframes' poses, which go to
-# `map.pt`, not to the trajectory).
+# keeps what it did. The trajectory is the authors' evaluated one (`estimate_c2w_list`, which
+# their src/tools/eval_ate.py scores): each frame as tracked, a keyframe's pose after its own
+# window (`Mapper.run` writes that one back; later windows refine the keyframes' poses, which go
+# to `map.pt`, not to the trajectory).
 
 
 # %%

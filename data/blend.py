@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: MIT
 """Our trajectory beside the authors': the keyframes' poses as the later windows refined them, and
 every other frame carried with the keyframes on either side, blended by nearness. Not DF-SLAM:
-the authors score each frame as tracked (dfslam.py's traj_est.txt), and so does the run.
+the authors score each frame as tracked (`estimate_c2w_list`, by their src/tools/eval_ate.py),
+and so does the run (dfslam.py's traj_est.txt).
 
     python dfslam.py --scene data/tiny
     python data/blend.py out/tiny         # traj_blend.txt, and its ATE into metrics.json
@@ -28,7 +29,8 @@ import reconstruct  # noqa: E402  (beside this file: the run's folder)
 # ## The frames between keyframes (ours)
 #
 # The windows go on refining keyframe poses long after each frame was tracked, and those
-# refinements never reach the authors' evaluated trajectory. This one takes them: each keyframe
+# refinements never reach the authors' evaluated trajectory (their `Mapper.run` writes back only
+# the current frame's pose). This one takes them: each keyframe
 # its last refined pose, and every other frame carried with the keyframes on either side, keeping
 # its pose relative to each as tracking left it, $\mathbf{T}_k' \mathbf{T}_k^{-1} \mathbf{T}_n$,
 # and blended by nearness in frames: frame 5, a quarter of the way from keyframe 4 to keyframe 8,

@@ -7,17 +7,22 @@ and the ground truth, and the figures of the method at work.
 
 It reads what the run wrote (metrics.json names the scene, config.json and map.pt hold the
 run's Config, map and poses as tracked) through dfslam.py's own functions, then:
-- data/reconstruct.py: mesh.ply, and every eval_every-th input view re-rendered at its estimated
-  pose, for depth L1 and PSNR (n_pictures of them drawn as view_NNNNNN.png). Not the paper's
-  depth L1: the authors' eval_recon.py renders 1000 random views of both meshes; this scores the
-  input views, re-rendered from the map at the estimated poses;
+- data/reconstruct.py: mesh.ply, and every eval_every-th held-out input view (a frame the run
+  did not map: reconstruct.held_out_views) re-rendered from the map at its estimated pose, for
+  depth_l1_cm and PSNR (n_pictures of them drawn as view_NNNNNN.png): ours, not the paper's
+  depth L1;
 - with the scene's mesh_gt.ply (or --gt-mesh) and ground-truth poses, accuracy, completion and
   completion ratio as NICE-SLAM defines them, with NICE-SLAM's 200,000 samples a mesh and no
-  alignment (the authors' eval_recon.py: 450,000, ICP first): the ground-truth mesh is culled
-  as the run culled its own (faces that no input view saw are dropped, with the views at their
-  ground-truth poses); mesh_samples points are drawn on each mesh by area; accuracy is the mean
-  distance from a reconstructed sample to the nearest ground-truth one, completion the reverse,
-  and the completion ratio the % of ground-truth samples within comp_threshold of it;
+  alignment (NICE-SLAM's and the authors' eval_recon.py `calc_3d_metric` align by ICP first;
+  the authors sample 450,000): the ground-truth mesh is culled as the run culled its own (faces
+  that no input view saw are dropped, with the views at their ground-truth poses); mesh_samples
+  points are drawn on each mesh by area; accuracy is the mean distance from a reconstructed
+  sample to the nearest ground-truth one, completion the reverse, and the completion ratio the %
+  of ground-truth samples within comp_threshold of it;
+- with the same ground truth, the paper's Table 1 depth L1 (mesh_depth_l1_cm): both meshes
+  rendered by a z-buffer (rasterize) from depth_views synthetic views the input frames observed,
+  as the authors' `calc_2d_metric` renders 1000 (mesh_depth_l1, and the cell "Depth L1 as the
+  paper's Table 1");
 - data/figures.py: the six figures in figures/ and trajectory.png;
 - data/blend.py (ours): traj_blend.txt, the refined keyframes with the frames between blended.
 The numbers are added to the run's metrics.json as each is known, and the row is printed.
@@ -123,15 +128,16 @@ def mesh_scores(run_dir, run, gt, mesh=None):
 # %% [markdown]
 # ## Depth L1 as the paper's Table 1
 #
-# The paper's depth L1 (after ESLAM) renders the depth of the reconstructed and of the
-# ground-truth mesh from synthetic views and takes the mean absolute difference over every pixel,
-# a pixel where a mesh shows nothing counting as depth 0 (the authors' `calc_2d_metric`, which
-# renders with open3d's visualiser: a display). Here a z-buffer of our own renders both meshes on
-# the CPU. Views: the centre drawn uniformly in the ground-truth mesh's box, a direction uniformly
-# on the sphere, `depth_view_size` pixels square at focal `depth_view_focal` (the authors' 500 and
-# 300); a view is kept only if the input frames observed it: its centre lies in space an input
-# frame saw as empty (in front of a measured depth), and every pixel of it shows a ground-truth
-# face that culling keeps (the authors reject a view into which any unseen point projects).
+# The paper's depth L1 (after ESLAM) renders the depth of the reconstructed and of the ground-truth
+# mesh from synthetic views and takes the mean absolute difference over every pixel, a pixel where a
+# mesh shows nothing counting as depth 0 (the authors' `calc_2d_metric`, which renders with open3d's
+# visualiser: a display, after aligning the meshes by ICP). Here a z-buffer of our own renders both
+# meshes on the CPU, without the alignment. Views: the centre drawn uniformly in the ground-truth
+# mesh's box, a direction uniformly on the sphere, `depth_view_size` pixels square at focal
+# `depth_view_focal` (the authors' 500 and 300); a view is kept only if the input frames observed
+# it: its centre lies in space an input frame saw as empty (in front of a measured depth), and every
+# pixel of it shows a ground-truth face that culling keeps (the authors reject a view into which any
+# unseen point projects).
 
 
 # %%

@@ -375,10 +375,15 @@ def lm_steps(model, cfg, lm, K, colour, depth, T_init, gen, iters):
 # `dfslam.slam` calls a tracker as it calls `dfslam.track`. This one runs Levenberg-Marquardt
 # (or, with `tracker = "adam"`, dfslam's own Adam), `warmup_factor` times the iterations for
 # frames 1 to `warmup_frames`. Why a warm-up: frame 1 has no velocity prior and starts from frame
-# 0's pose, and every frame's motion (2-3 cm on the rooms here) is larger than the steps Adam
-# takes at the authors' rates (about 2 mm an iteration), so the first frames end short of their
-# poses; frames 2 and 3 have Eq. (12)'s guess, but it extrapolates frame 1's shortfall. The paper
-# has none: `warmup_frames = 0`.
+# 0's pose, and every frame's motion (1.6-2.9 cm in the bundled rooms' traj.txt) is larger than
+# the steps Adam takes at the authors' rates (about 2 mm an iteration: Kingma and Ba, ICLR 2015,
+# Sec. 2.1), so the first frames end short of their poses; frames 2 and 3 have Eq. (12)'s guess,
+# but it extrapolates frame 1's shortfall. The paper has none: `warmup_frames = 0`.
+# Levenberg-Marquardt seldom needs it: its steps shrink tenfold or
+# more each time (data/tiny, seed 0, frame 1: 1.8 cm, 1.5 mm, 0.05 mm, then 0.009 mm, under
+# `lm_tol`), so within its 3 steps it has converged; there the warm-up's extra steps stopped on
+# `lm_tol` within one to five more, each refused (no lower loss), the poses kept were the 3-step
+# ones and, its rays drawn once a frame, so was the random stream: the same bytes (frames 0-4).
 
 
 # %%

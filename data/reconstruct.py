@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""The reconstruction of a finished dfslam run: its mesh, and its input views re-rendered.
+"""The reconstruction of a finished dfslam run: its mesh, and its held-out input views re-rendered.
 
     python dfslam.py --scene data/tiny
     python data/reconstruct.py out/tiny      # or data/evaluate.py, which runs this and more
@@ -8,10 +8,12 @@ It reads the run's folder through dfslam.py's own functions (metrics.json names 
 config.json holds the run's Config, map.pt the map and the poses) and writes, by its settings
 (EvalConfig: scene.json's "tools" -> "evaluate", then the flags):
 - mesh.ply: marching cubes of the SDF s at mesh_voxel inside the bound, coloured by the colour
-  decoder, without the faces that no input view saw at its estimated pose (the authors' culling);
-- depth_l1_cm and psnr_db into metrics.json: every eval_every-th input view re-rendered at its
-  estimated pose through Eq. (2)-(6), compared on eval_pixels of its pixels with depth (the
-  paper's Table 1 renders the mesh instead, which needs a display: left out).
+  decoder, without the faces that no input view saw at its estimated pose (the authors' culling,
+  `cull_mesh` in their src/tools/cull_mesh.py);
+- depth_l1_cm and psnr_db into metrics.json: every eval_every-th held-out input view (a frame
+  the run did not map, held_out_views) re-rendered at its estimated pose through Eq. (2)-(6),
+  compared on eval_pixels of its pixels with depth (ours: the paper's Table 1 depth L1 renders
+  both meshes instead, which data/evaluate.py scores as mesh_depth_l1_cm).
 Bad input (no run there, a run without its map) exits 2 with one line naming the file.
 Needs dfslam.py (one folder up) and scikit-image.
 """
@@ -52,7 +54,7 @@ class EvalConfig:
     mesh_voxel: float = 0.01  # authors (Replica): marching-cubes grid spacing (m)
     mesh_samples: int = 200_000  # NICE-SLAM's samples a mesh for acc / comp (authors' 450,000)
     comp_threshold: float = 0.05  # NICE-SLAM's: completion ratio counts gt within 5 cm
-    eval_every: int = 4  # re-render every k-th input view for depth L1 and PSNR
+    eval_every: int = 4  # ours: re-render every k-th held-out input view (depth L1, PSNR)
     eval_pixels: int = 8192  # ours: a view is scored on this many of its pixels with depth (0: all)
     n_pictures: int = 3  # input | rendered | error pictures written
     picture_dpi: int = 100  # pixels per inch of each picture and figure (PNG)
@@ -129,7 +131,8 @@ def open_map(run_dir, device=None):
 # ## The mesh: marching cubes, culling, PLY
 #
 # Marching cubes of $s$ at `mesh_voxel`, coloured by the colour decoder, with the faces no input
-# frame saw removed (the authors' culling). PLY is written and read here without a mesh library.
+# frame saw removed (the authors' culling, `cull_mesh`). PLY is written and read here without a
+# mesh library.
 
 
 # %%
@@ -282,12 +285,13 @@ def read_ply(path):
 # %% [markdown]
 # ## The input views, re-rendered
 #
-# Every `eval_every`-th input view is rendered again at its estimated pose, sampled as training
-# samples it; depth L1 and PSNR compare it with the input on `eval_pixels` of its pixels with
-# depth, drawn at random (all of them where it has fewer). The views a picture shows are rendered
-# whole (every pixel with depth). Ours, and another quantity
-# than the paper's depth L1, which the authors' eval_recon.py takes from 1000 random views of
-# the two meshes (a renderer with a display).
+# Every `eval_every`-th held-out input view (a frame the run did not map, so that no view the map
+# was fitted to is scored) is rendered again at its estimated pose, sampled as training samples
+# it; depth L1 and PSNR compare it with the input on `eval_pixels` of its pixels with depth, drawn
+# at random (all of them where it has fewer). The views a picture shows are rendered whole (every
+# pixel with depth). Ours, and another quantity than the paper's depth L1, which the authors'
+# eval_recon.py `calc_2d_metric` takes from 1000 random views of the two meshes (data/evaluate.py
+# scores that one, `mesh_depth_l1`).
 
 
 # %%
