@@ -521,7 +521,7 @@ def dct_atoms(channels, reso):
 #
 # Tiles do not join smoothly. The map jumps from 1 back to 0 at every tile border, and a basis
 # grid's two end faces hold different values (its cosine atoms already do: 1, 0, -1, 0, ...), so
-# $b(x)$, and with it $f$ and $s$, jump there (a test measures $b$'s jump); so the SDF's normals,
+# $b(x)$, and with it $f$ and $s$, jump there (a test measures all three); so the SDF's normals,
 # the pose gradients and the mesh can all meet a seam, which the factor-grid figure draws dashed
 # (`mark_tiles` in data/figures.py).
 

@@ -538,10 +538,27 @@ def test_the_basis_features_jump_at_a_tile_border_and_are_smooth_within_a_tile()
     x = torch.stack([torch.full((3,), 0.1), torch.full((3,), 0.2), z], -1)  # (3, 3)
     with torch.no_grad():
         b = model.geo.basis_features(x)[:, finest]
+        f = model.geo(x)
+        s = model.sdf(x)
     within = (b[1] - b[0]).abs().max()
     across = (b[2] - b[1]).abs().max()
     assert across > 1e-3
     assert across > 100 * within
+    # and so do the feature f = b c and the TSDF s decoded from it
+    assert (f[2] - f[1]).abs().max() > 100 * (f[1] - f[0]).abs().max()
+    assert (s[2] - s[1]).abs() > 100 * (s[1] - s[0]).abs()
+
+
+def test_eq_2s_opacity_at_s_in_units_of_tr_and_why_not_in_metres():
+    """The numbers the decoders' cell gives: opacity 0.065 / 0.38 / 0.70 / 0.99 at s = 0.5 /
+    0.3 / 0.2 / 0 (s in units of tr); with s in metres, sigma(-10 s) stays within 0.35-0.65
+    over |s| < tr = 6 cm and the opacity above 0.97."""
+    alpha = dfslam.opacity(torch.tensor([0.5, 0.3, 0.2, 0.0]), 10.0)
+    torch.testing.assert_close(alpha, torch.tensor([0.065, 0.38, 0.70, 0.99]), atol=0.01, rtol=0)
+    s = torch.linspace(-0.06, 0.06, 121)  # metres
+    sig = torch.sigmoid(-10 * s)
+    assert 0.35 <= sig.min() and sig.max() <= 0.65
+    assert dfslam.opacity(s, 10.0).min() > 0.97
 
 
 def test_dct_atoms_beyond_the_first_are_mean_free_unit_and_distinct():
@@ -3065,6 +3082,25 @@ KINECT = (0.0012, 0.0019, 0.4)  # the Kinect's sigma = a + b (D - c)^2 (Nguyen e
 @pytest.mark.parametrize("name,value,source", LM_DEFAULTS, ids=[row[0] for row in LM_DEFAULTS])
 def test_our_trackers_defaults_each_say_they_are_ours(name, value, source):
     check_default(lm_tracker.LMConfig, name, value, source)
+
+
+def test_slow_lms_warm_up_changes_no_byte_where_its_3_steps_have_converged(tmp_path):
+    """lm_tracker's warm-up cell: on data/tiny (seed 0, frames 0-4) Levenberg-Marquardt has
+    converged within its 3 steps, the warm-up's extra steps stop on lm_tol, refused, and the
+    trajectory comes out the same bytes; Adam's warm-up, whose steps are capped near its rate,
+    moves the poses."""
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "frames": 5})
+    scene = dfslam.prepare_scene(scene, cfg, log=quiet)
+    trajectories = {}
+    for tracker in ("lm", "adam"):
+        for warm in (0, 3):
+            lm = lm_tracker.LMConfig(tracker=tracker, warmup_frames=warm)
+            out = tmp_path / f"{tracker}{warm}"
+            dfslam.run(cfg, scene, str(out), log=quiet, tracker=lm_tracker.make_tracker(lm))
+            trajectories[tracker, warm] = (out / "traj_est.txt").read_bytes()
+    assert trajectories["lm", 0] == trajectories["lm", 3]
+    assert trajectories["adam", 0] != trajectories["adam", 3]
 
 
 def test_the_tracker_is_adam_or_lm_and_the_warm_up_multiplies_either_ones_iterations():
