@@ -434,8 +434,8 @@ def reconstruct(run_dir, run, model, est, evals, shown=(), log=None):
     (rerender_views)."""
     cfg = run.cfg
     ev = run.ev
-    print(f"{run_dir}: the mesh at {ev.mesh_voxel} m, {len(evals)} views not mapped "
-          "re-rendered", file=log)
+    print(f"{run_dir}: the mesh at {ev.mesh_voxel} m, held-out views re-rendered: {len(evals)}",
+          file=log)
 
     path = os.path.join(run_dir, "mesh.ply")
     write_mesh(path, model, cfg, ev, run.scene, run.ids, est, log)
