@@ -207,6 +207,14 @@ class Config:
 
 
 # %%
+def rigid(R, t):
+    """Poses (..., 4, 4) of rotations R (..., 3, 3) and translations t (..., 3)."""
+    top = torch.cat([R, t[..., None]], -1)  # (..., 3, 4)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1
+    return torch.cat([top, bottom], -2)
+
+
 def hat(xi):
     """se(3) twist (..., 6) = (rho, phi) -> 4x4 matrix [[phi^, rho], [0, 0]]."""
     x, y, z, a, b, c = xi.unbind(-1)
@@ -244,10 +252,7 @@ def se3_exp(xi):
     phi_hat2 = phi_hat @ phi_hat
     R = eye + a * phi_hat + b * phi_hat2
     V = eye + b * phi_hat + c * phi_hat2
-    top = torch.cat([R, V @ rho], -1)  # (..., 3, 4)
-    bottom = torch.zeros_like(top[..., :1, :])
-    bottom[..., 0, 3] = 1
-    return torch.cat([top, bottom], -2)  # (..., 4, 4)
+    return rigid(R, (V @ rho)[..., 0])
 
 
 # %%
@@ -279,14 +284,6 @@ def rotation_to_quaternion(R):
     return q / q.norm(dim=-1, keepdim=True)
 
 
-def pose_of(q, t):
-    """Poses (..., 4, 4) of quaternions q (..., 4) and world translations t (..., 3)."""
-    top = torch.cat([quaternion_to_rotation(q), t[..., None]], -1)  # (..., 3, 4)
-    bottom = torch.zeros_like(top[..., :1, :])
-    bottom[..., 0, 3] = 1
-    return torch.cat([top, bottom], -2)
-
-
 def pose_variables(T0, pose_vars, lr_trans, lr_rot, trainable=True):
     """What Adam moves to refine poses T0 (..., 4, 4) -> its parameter groups at lr_trans (m)
     and lr_rot (rad), and a function giving the poses they stand for now: the authors'
@@ -306,7 +303,7 @@ def pose_variables(T0, pose_vars, lr_trans, lr_rot, trainable=True):
     groups = [{"params": [t], "lr": lr_trans}, {"params": [q], "lr": lr_rot / 2}]
 
     def poses():
-        return pose_of(q, t)
+        return rigid(quaternion_to_rotation(q), t)
     return groups, poses
 
 
@@ -316,8 +313,7 @@ def orthonormalize(T):
     poses drift off SO(3), compounding along a sequence (the authors' quaternions are normalised
     when made matrices, by `cam_pose_to_matrix`)."""
     U, _, Vh = torch.linalg.svd(T[..., :3, :3])
-    top = torch.cat([U @ Vh, T[..., :3, 3:]], -1)  # (..., 3, 4)
-    return torch.cat([top, T[..., 3:, :]], -2)  # (..., 4, 4)
+    return rigid(U @ Vh, T[..., :3, 3])
 
 
 def camera_directions(uv, K):
