@@ -1206,14 +1206,14 @@ def quaternion_step(T0, T1, step):
     return False
 
 
-def test_each_pose_learning_rate_moves_its_own_variables_by_it(tiny_model, spy):
-    """Adam's first step moves every parameter by its learning rate, so the second iteration's
-    pose has the camera centre moved by lr_trans along each world axis and the quaternion's
-    four components by lr_rot / 2 (the authors' variables): in tracking and in mapping, where
-    the window's first frame is held."""
+def second_poses(tiny_model, spy, pose_vars):
+    """The poses the second iteration renders at, with pose rates 0.003 / 0.007 (tracking) and
+    0.004 / 0.009 (mapping): -> the start T, tracking's pose, and the mapping window's per-ray
+    poses (the first frame held, the second free from ray map_pixels // 2 on)."""
     scene, cfg, model = tiny_model
     cfg = dataclasses.replace(
         cfg,
+        pose_vars=pose_vars,
         track_iters=2,
         map_iters=2,
         track_lr_trans=0.003,
@@ -1225,52 +1225,40 @@ def test_each_pose_learning_rate_moves_its_own_variables_by_it(tiny_model, spy):
     colour, depth, T = tiny_frame(scene, 2)
     g = torch.Generator().manual_seed(0)
     dfslam.track(model, cfg, scene.K, colour, depth, T, g)
-    second = calls[1]["c2w"][0].detach()
-    assert np.allclose((second[:3, 3] - T[:3, 3]).abs(), 0.003, rtol=0.05)
-    assert quaternion_step(T, second, 0.0035)
-    assert not quaternion_step(T, second, 0.007)
+    tracked = calls[1]["c2w"][0].detach()
 
     calls.clear()
     kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
     dfslam.map_window(model, cfg, scene.K, [kf, kf], g, iters=2, n_fixed=1)
-    second = calls[1]["c2w"].detach()
-    free = second[cfg.map_pixels // 2]  # the free frame's first ray
+    mapped = calls[1]["c2w"].detach()
+    torch.testing.assert_close(mapped[0], T)  # the first frame is held
+    return T, tracked, mapped[cfg.map_pixels // 2]
+
+
+def test_each_pose_learning_rate_moves_its_own_variables_by_it(tiny_model, spy):
+    """Adam's first step moves every parameter by its learning rate, so the second iteration's
+    pose has the camera centre moved by lr_trans along each world axis and the quaternion's
+    four components by lr_rot / 2 (the authors' variables): in tracking and in mapping, where
+    the window's first frame is held."""
+    T, tracked, free = second_poses(tiny_model, spy, "quaternion")
+    assert np.allclose((tracked[:3, 3] - T[:3, 3]).abs(), 0.003, rtol=0.05)
+    assert quaternion_step(T, tracked, 0.0035)
+    assert not quaternion_step(T, tracked, 0.007)
     assert np.allclose((free[:3, 3] - T[:3, 3]).abs(), 0.004, rtol=0.05)
     assert quaternion_step(T, free, 0.0045)
-    torch.testing.assert_close(second[0], T)  # the first frame is held
 
 
 def test_each_pose_learning_rate_moves_its_own_half_of_the_twist(tiny_model, spy):
     """With pose_vars "twist" (ours), the second iteration's pose is T exp(xi) with |rho_k| =
     lr_trans and |phi_k| = lr_rot: in tracking and in mapping, where the window's first frame
     is held."""
-    scene, cfg, model = tiny_model
-    cfg = dataclasses.replace(
-        cfg,
-        pose_vars="twist",
-        track_iters=2,
-        map_iters=2,
-        track_lr_trans=0.003,
-        track_lr_rot=0.007,
-        map_lr_trans=0.004,
-        map_lr_rot=0.009,
-    )
-    calls = spy("frame_loss")
-    colour, depth, T = tiny_frame(scene, 2)
-    g = torch.Generator().manual_seed(0)
-    dfslam.track(model, cfg, scene.K, colour, depth, T, g)
-    rho, phi = pose_increment(T, calls[1]["c2w"][0].detach())
+    T, tracked, free = second_poses(tiny_model, spy, "twist")
+    rho, phi = pose_increment(T, tracked)
     assert np.allclose(rho.abs(), 0.003, rtol=0.05)
     assert np.allclose(phi.abs(), 0.007, rtol=0.05)
-
-    calls.clear()
-    kf = dfslam.make_keyframe(colour, depth, T, scene.depth_scale)
-    dfslam.map_window(model, cfg, scene.K, [kf, kf], g, iters=2, n_fixed=1)
-    second = calls[1]["c2w"].detach()
-    rho, phi = pose_increment(T, second[cfg.map_pixels // 2])  # the free frame's first ray
+    rho, phi = pose_increment(T, free)
     assert np.allclose(rho.abs(), 0.004, rtol=0.05)
     assert np.allclose(phi.abs(), 0.009, rtol=0.05)
-    torch.testing.assert_close(second[0], T)  # the first frame is held
 
 
 def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(tiny_model):
@@ -4782,15 +4770,19 @@ def slow_ray_depths(verts, faces, K, H, W):
         for u in range(W):
             d = np.array([(u - cx) / fx, (v - cy) / fy, 1.0])  # d_z = 1: t is the depth
             for k, (a, b, c) in enumerate(verts[faces]):
-                e1, e2 = b - a, c - a
+                e1 = b - a
+                e2 = c - a
                 p = np.cross(d, e2)
                 det = e1 @ p
                 if abs(det) < 1e-12:
                     continue
-                s = -a
+                s = -a  # from the corner a to the camera at the origin
                 q = np.cross(s, e1)
-                b1, b2, t = (s @ p) / det, (d @ q) / det, (e2 @ q) / det
-                hit = b1 >= 0 and b2 >= 0 and b1 + b2 <= 1 and t > 0
+                b1 = (s @ p) / det
+                b2 = (d @ q) / det
+                t = (e2 @ q) / det
+                inside = b1 >= 0 and b2 >= 0 and b1 + b2 <= 1
+                hit = inside and t > 0
                 if hit and (face[v, u] < 0 or t < depth[v, u]):
                     depth[v, u], face[v, u] = t, k
     return depth, face
@@ -4837,13 +4829,16 @@ def test_table_1s_depth_l1_is_the_mean_over_observed_views_of_every_pixels_error
     # The same 4 views again, by the same seed: their ground-truth depth, by hand.
     rng = np.random.default_rng(0)
     K = (10, 10, 7.5, 7.5)
-    lo, hi = gt.full[0].min(0), gt.full[0].max(0)
+    lo = gt.full[0].min(0)
+    hi = gt.full[0].max(0)
     means = []
     while len(means) < 4:
-        origin, direction = rng.uniform(lo, hi), rng.normal(size=3)
+        origin = rng.uniform(lo, hi)
+        direction = rng.normal(size=3)
         if not evaluate.in_observed_space(origin, gt.views, run.scene.K):
             continue
-        d, shown = evaluate.rasterize(*gt.full, evaluate.look_along(origin, direction), K, 16, 16)
+        c2w = evaluate.look_along(origin, direction)
+        d, shown = evaluate.rasterize(*gt.full, c2w, K, 16, 16)
         if (shown >= 0).all() and gt.seen[shown].all():
             means.append(d.mean())
     assert none == pytest.approx(100 * np.mean(means))

@@ -109,7 +109,8 @@ def ground_truth(run, gt_mesh=None):
 
     verts, faces, _ = reconstruct.read_ply(path)
     views = list(reconstruct.input_views(scene, run.ids, gt_poses))
-    seen = reconstruct.seen_vertices(verts, views, scene.K, run.cfg.tr)[faces].any(1)  # (F,)
+    seen_verts = reconstruct.seen_vertices(verts, views, scene.K, run.cfg.tr)  # (V,)
+    seen = seen_verts[faces].any(1)  # (F,) a face with a vertex seen
     used, kept = np.unique(faces[seen], return_inverse=True)
     culled = (verts[used], kept.reshape(-1, 3))
     return GroundTruth(culled, (verts, faces), seen, views), ""
@@ -141,6 +142,39 @@ def mesh_scores(run_dir, run, gt, mesh=None):
 
 
 # %%
+def project_faces(verts, faces, c2w, K, near):
+    """The faces of a mesh (verts (V, 3), faces (F, 3)) wholly in front of camera c2w (4, 4) by
+    more than `near` -> their indices (F',), corners' depths z (F', 3) and pixel coordinates u,
+    v (F', 3) through K = (fx, fy, cx, cy)."""
+    fx, fy, cx, cy = K
+    offsets = torch.as_tensor(verts, dtype=torch.float64) - torch.as_tensor(c2w[:3, 3])
+    p = offsets @ torch.as_tensor(c2w[:3, :3])  # camera coordinates (V, 3)
+    tri = p[torch.as_tensor(faces)]  # (F, 3 corners, 3)
+    keep = (tri[..., 2] > near).all(1)
+    tri = tri[keep]
+    z = tri[..., 2]  # (F', 3)
+    u = fx * tri[..., 0] / z + cx  # (F', 3) the corners in the image
+    v = fy * tri[..., 1] / z + cy
+    return torch.nonzero(keep)[:, 0], z, u, v
+
+
+def pixel_boxes(u, v, H, W):
+    """Each projected face's box of pixel centres (corners u, v (F, 3)), clipped to the image
+    -> its first column and row (F,), its width (F,) and its count of pixels (F,)."""
+    u0 = u.min(1).values.ceil().clamp(0, W)
+    u1 = u.max(1).values.floor().clamp(-1, W - 1)
+    v0 = v.min(1).values.ceil().clamp(0, H)
+    v1 = v.max(1).values.floor().clamp(-1, H - 1)
+    width = (u1 - u0 + 1).clamp(min=0).long()  # (F,)
+    height = (v1 - v0 + 1).clamp(min=0).long()
+    return u0, v0, width, width * height
+
+
+def cross2(x, y):
+    """The 2-D cross product of rows of x and y (P, 2) -> (P,)."""
+    return x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]
+
+
 def rasterize(verts, faces, c2w, K, H, W, near=1e-3, chunk=1 << 22):
     """Depth (H, W) of a triangle mesh, verts (V, 3) faces (F, 3), seen from c2w (4, 4) through
     K = (fx, fy, cx, cy): at each pixel centre the nearest surface's depth along the optical
@@ -148,48 +182,31 @@ def rasterize(verts, faces, c2w, K, H, W, near=1e-3, chunk=1 << 22):
     projected, the pixels inside it get its depth, perspective-correct (1 / z is affine in the
     image), and each pixel keeps the nearest. Faces reaching within `near` of the camera plane
     are left out (no clipping)."""
-    fx, fy, cx, cy = K
     if not len(faces):
         return np.zeros((H, W)), np.full((H, W), -1)
-    p = (torch.as_tensor(verts, dtype=torch.float64) - torch.as_tensor(c2w[:3, 3])) @ \
-        torch.as_tensor(c2w[:3, :3])  # camera coordinates (V, 3)
-    tri = p[torch.as_tensor(faces)]  # (F, 3 corners, 3)
-    z = tri[..., 2]  # (F, 3)
-    keep = (z > near).all(1)
-    tri = tri[keep]
-    z = z[keep]
-    ids = torch.nonzero(keep)[:, 0]  # each kept face's index (F',)
-    u = fx * tri[..., 0] / z + cx  # (F', 3) the corners in the image
-    v = fy * tri[..., 1] / z + cy
-
-    # Each face's box of pixel centres, clipped to the image.
-    u0 = u.min(1).values.ceil().clamp(0, W)
-    u1 = u.max(1).values.floor().clamp(-1, W - 1)
-    v0 = v.min(1).values.ceil().clamp(0, H)
-    v1 = v.max(1).values.floor().clamp(-1, H - 1)
-    bw = (u1 - u0 + 1).clamp(min=0).long()  # (F',)
-    bh = (v1 - v0 + 1).clamp(min=0).long()
-    count = bw * bh  # pixels in each box
+    ids, z, u, v = project_faces(verts, faces, c2w, K, near)
+    u0, v0, width, count = pixel_boxes(u, v, H, W)
 
     best = torch.full((H * W,), torch.inf, dtype=torch.float64)
     face = torch.full((H * W,), -1, dtype=torch.long)
-    for part in torch.arange(len(count)).split(max(1, chunk // max(int(count.max()), 1))):
+    per_part = max(1, chunk // max(int(count.max()), 1))  # faces a batch
+    for part in torch.arange(len(count)).split(per_part):
         f = part.repeat_interleave(count[part])  # (P,) a face for each (face, pixel) pair
         if not len(f):
             continue
         start = torch.cumsum(count[part], 0) - count[part]  # (n,)
         k = torch.arange(len(f)) - start.repeat_interleave(count[part])  # index in its box
-        pu = u0[f] + k % bw[f]  # (P,) the pixel centre
-        pv = v0[f] + k // bw[f]
+        pu = u0[f] + k % width[f]  # (P,) the pixel centre
+        pv = v0[f] + k // width[f]
 
         # Barycentric coordinates of the pixel centre in the projected triangle.
         a = torch.stack([u[f, 0], v[f, 0]], -1)
         e1 = torch.stack([u[f, 1], v[f, 1]], -1) - a  # (P, 2)
         e2 = torch.stack([u[f, 2], v[f, 2]], -1) - a
         q = torch.stack([pu, pv], -1) - a
-        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        b1 = (q[:, 0] * e2[:, 1] - q[:, 1] * e2[:, 0]) / det
-        b2 = (e1[:, 0] * q[:, 1] - e1[:, 1] * q[:, 0]) / det
+        det = cross2(e1, e2)
+        b1 = cross2(q, e2) / det
+        b2 = cross2(e1, q) / det
         b0 = 1 - b1 - b2
         inside = (b0 >= 0) & (b1 >= 0) & (b2 >= 0) & (det != 0)
 
@@ -207,7 +224,9 @@ def rasterize(verts, faces, c2w, K, H, W, near=1e-3, chunk=1 << 22):
 def look_along(origin, direction):
     """A camera-to-world pose (4, 4), OpenCV axes, at origin (3,) looking along direction (3,)."""
     z = direction / np.linalg.norm(direction)
-    helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    helper = np.array([0.0, 0.0, 1.0])  # any direction not along z
+    if abs(z[2]) >= 0.9:
+        helper = np.array([1.0, 0.0, 0.0])
     x = np.cross(helper, z)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
@@ -228,7 +247,8 @@ def in_observed_space(point, views, K):
             continue
         u = round(fx * p[0] / p[2] + cx)
         v = round(fy * p[1] / p[2] + cy)
-        if 0 <= u < W and 0 <= v < H and depth[v, u] > p[2]:
+        in_image = 0 <= u < W and 0 <= v < H
+        if in_image and depth[v, u] > p[2]:
             return True
     return False
 
@@ -241,13 +261,16 @@ def mesh_depth_l1(rec, gt, seen_faces, views, frame_K, ev, seed, log=None):
     kept, views drawn)."""
     rng = np.random.default_rng(seed)
     n = ev.depth_view_size
-    K = (ev.depth_view_focal, ev.depth_view_focal, (n - 1) / 2, (n - 1) / 2)
+    f = ev.depth_view_focal
+    c = (n - 1) / 2  # the principal point, at the image's centre
+    K = (f, f, c, c)
     lo = gt[0].min(0)  # the ground-truth mesh's box
     hi = gt[0].max(0)
 
     errors = []
     drawn = 0
-    while len(errors) < ev.depth_views and drawn < ev.depth_views * ev.depth_view_tries:
+    most = ev.depth_views * ev.depth_view_tries  # views drawn before giving up
+    while len(errors) < ev.depth_views and drawn < most:
         drawn += 1
         origin = rng.uniform(lo, hi)
         direction = rng.normal(size=3)
@@ -255,13 +278,13 @@ def mesh_depth_l1(rec, gt, seen_faces, views, frame_K, ev, seed, log=None):
             continue
         c2w = look_along(origin, direction)
         d_gt, shown = rasterize(*gt, c2w, K, n, n)
-        if (shown < 0).any() or not seen_faces[shown].all():
+        unseen = (shown < 0).any() or not seen_faces[shown].all()
+        if unseen:
             continue  # it shows a face no input frame saw, or nothing
         d_rec = rasterize(*rec, c2w, K, n, n)[0]
         errors.append(np.abs(d_gt - d_rec).mean())
         progress(len(errors) - 1, ev.depth_views, "Table 1's depth L1: synthetic", log)
-    need(errors, f"no view of {ev.depth_views * ev.depth_view_tries} drawn was observed by the "
-         "input frames (Table 1's depth L1)")
+    need(errors, f"no view of {most} drawn was observed by the input frames (Table 1's depth L1)")
     return 100 * float(np.mean(errors)), len(errors), drawn
 
 
@@ -337,7 +360,8 @@ def read_tum(path, stamps, tolerance=0.005):
         k = np.abs(rows[:, 0] - t).argmin()
         if abs(rows[k, 0] - t) <= tolerance:
             poses[n] = np.eye(4)
-            poses[n, :3, :3] = Rotation.from_quat(rows[k, 4:8]).as_matrix()  # scalar-last
+            quaternion = rows[k, 4:8]  # qx qy qz qw, scalar-last as scipy's
+            poses[n, :3, :3] = Rotation.from_quat(quaternion).as_matrix()
             poses[n, :3, 3] = rows[k, 1:4]
     return poses
 
@@ -360,7 +384,9 @@ def foreign_run(scene_dir, traj, mesh, out, settings):
     metrics = {"scene": os.path.abspath(scene_dir), "n_frames": int(has.sum())}
     if scene.poses is not None:
         ok = has & np.isfinite(scene.poses[ids]).all((1, 2))
-        metrics.update(dfslam.ate(poses[ok, :3, 3], scene.poses[ids][ok, :3, 3]))
+        est_t = poses[ok, :3, 3]
+        gt_t = scene.poses[ids][ok, :3, 3]
+        metrics.update(dfslam.ate(est_t, gt_t))
     with open(os.path.join(out, "traj_est.txt"), "w") as f:
         for n in np.nonzero(has)[0]:
             f.write(dfslam.tum_line(stamps[n], poses[n]) + "\n")
@@ -411,8 +437,10 @@ def main(argv=None):
         flags = reconstruct.eval_flags(args)
         if args.traj:
             need(args.scene and not args.run, "--traj needs --scene (and no run folder)")
-            settings = {k: getattr(args, k) for k in INPUT_FIELDS if getattr(args, k) is not None}
-            out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.traj)), "scored")
+            given = {k: getattr(args, k) for k in INPUT_FIELDS}
+            settings = {k: value for k, value in given.items() if value is not None}
+            folder = os.path.dirname(os.path.abspath(args.traj))
+            out = args.out or os.path.join(folder, "scored")
             metrics, why = evaluate_files(args.scene, args.traj, args.mesh, out, settings,
                                           args.gt_mesh, flags)
         else:
