@@ -11,10 +11,9 @@ for geometry and for appearance), the decoders, TSDF-to-weight conversion, depth
 feature-integration colour rendering, the four losses, constant-velocity tracking by Adam,
 windowed keyframe mapping with joint pose refinement. Where this file departs from both the
 paper and the authors' code (the ranked window, the SDF bands' means, the untracked-frame rule,
-a faster CPU lookup with the same values, ...; and, as an option, a twist for the pose's
-variables), the README's "Departures" table lists each with its reason. Then what the command
-needs: the scene reader (one layout: data/prepare_*.py convert other datasets), the run's
-trajectory, metrics and map, and the command line.
+a faster CPU lookup with the same values, ...), the README's "Departures" table lists each with
+its reason. Then what the command needs: the scene reader (one layout: data/prepare_*.py
+convert other datasets), the run's trajectory, metrics and map, and the command line.
 Beside it in data/, each plugging into this file's loop or reading a run's folder through its
 functions: our additions that change results (data/lm_tracker.py: Levenberg-Marquardt tracking,
 depth-noise weights, a warm-up; data/blend.py: a trajectory from the refined keyframes), the
@@ -143,7 +142,6 @@ class Config:
     track_pixels: int = 2000  # paper: R_t
     track_iters: int = 8  # paper (Replica)
     track_edge: int = 75  # authors: border (px of the input, before --downscale) not tracked
-    pose_vars: str = "quaternion"  # authors: Adam on (q, t in the world); "twist": ours, T0 exp(xi)
     track_lr_trans: float = 0.002  # authors' lr_T (m)
     track_lr_rot: float = 0.002  # rad; the quaternion takes half: the authors' lr_R 0.001
     track_betas: tuple = (0.5, 0.999)  # authors: Adam betas for the pose
@@ -184,14 +182,12 @@ class Config:
 # $q = (w, x, y, z)$, made a rotation after normalising, and the camera centre $t$ in world
 # coordinates, both started at the pose to refine: every iterate is a rotation and a translation.
 # A unit quaternion's $(x, y, z)$ is $\sin(\theta / 2)$ times the axis, so a rate in radians is
-# halved for it. The other choice, ours (`pose_vars = "twist"`): a twist
-# $\xi = (\rho, \phi) \in \mathbb{R}^6$ applied on the right, $\mathbf{T} = \mathbf{T}_0
-# \exp(\xi^\wedge)$, started at zero, which moves the pose in the camera's own axes. Which
-# axes matters to Adam, whose early steps are about its rate along each variable whatever the
-# gradient's size (Kingma and Ba, ICLR 2015, Sec. 2.1): a 2.5 cm move that lies 1.8 cm along its
-# largest world axis but 2.2 cm along its largest camera axis (frames 0-1 of
-# `data/hard1/traj.txt`) is within reach of ten 2 mm steps in the first and not the second (the
-# README measures both).
+# halved for it. Which variables matters to Adam, whose early steps are about its rate along each
+# variable whatever the gradient's size (Kingma and Ba, ICLR 2015, Sec. 2.1): a twist on the right,
+# $\mathbf{T}_0 \exp(\xi^\wedge)$, moves the pose in the camera's axes, and a 2.5 cm move that lies
+# 1.8 cm along its largest world axis but 2.2 cm along its largest camera axis (frames 0-1 of
+# `data/hard1/traj.txt`) is within reach of ten 2 mm steps in the first and not the second. Our
+# Levenberg-Marquardt tracker (`data/lm_tracker.py`) steps such a twist: its steps are not Adam's.
 #
 # A pixel $(u, v)$ casts a ray from the camera centre $\mathbf{o}$ along $\mathbf{d}$, and the
 # paper's samples on it are
@@ -213,46 +209,6 @@ def rigid(R, t):
     bottom = torch.zeros_like(top[..., :1, :])
     bottom[..., 0, 3] = 1
     return torch.cat([top, bottom], -2)
-
-
-def hat(xi):
-    """se(3) twist (..., 6) = (rho, phi) -> 4x4 matrix [[phi^, rho], [0, 0]]."""
-    x, y, z, a, b, c = xi.unbind(-1)
-    o = torch.zeros_like(a)
-    rows = [[o, -c, b, x],
-            [c, o, -a, y],
-            [-b, a, o, z],
-            [o, o, o, o]]
-    return torch.stack([torch.stack(row, -1) for row in rows], -2)  # (..., 4, 4)
-
-
-def se3_exp(xi):
-    """Exponential map of se(3), (..., 6) -> (..., 4, 4): a pose increment applied on the right,
-    T = T0 exp(xi), in closed form (Rodrigues), so that no step waits for the host:
-    R = I + A Phi + B Phi^2, t = (I + B Phi + C Phi^2) rho, Phi = phi^ and theta = |phi|."""
-    rho = xi[..., :3, None]  # (..., 3, 1)
-    phi_hat = hat(xi)[..., :3, :3]  # (..., 3, 3)
-    theta2 = (xi[..., 3:] ** 2).sum(-1)[..., None, None]  # (..., 1, 1)
-
-    # A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3 with t = theta. Below
-    # t = 0.5, their Taylor series: exact in float32 and smooth at t = 0, where every step
-    # starts. Above, the closed forms, with theta = 1 where they go unused (no 0 / 0 in a
-    # gradient).
-    t2 = theta2
-    small = t2 < 0.25
-    theta = torch.where(small, torch.ones_like(t2), t2).sqrt()
-    a_series = 1 - t2 / 6 + t2 ** 2 / 120 - t2 ** 3 / 5040 + t2 ** 4 / 362880
-    b_series = 1 / 2 - t2 / 24 + t2 ** 2 / 720 - t2 ** 3 / 40320 + t2 ** 4 / 3628800
-    c_series = 1 / 6 - t2 / 120 + t2 ** 2 / 5040 - t2 ** 3 / 362880 + t2 ** 4 / 39916800
-    a = torch.where(small, a_series, torch.sin(theta) / theta)
-    b = torch.where(small, b_series, (1 - torch.cos(theta)) / theta ** 2)
-    c = torch.where(small, c_series, (theta - torch.sin(theta)) / theta ** 3)
-
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
-    phi_hat2 = phi_hat @ phi_hat
-    R = eye + a * phi_hat + b * phi_hat2
-    V = eye + b * phi_hat + c * phi_hat2
-    return rigid(R, (V @ rho)[..., 0])
 
 
 # %%
@@ -284,20 +240,10 @@ def rotation_to_quaternion(R):
     return q / q.norm(dim=-1, keepdim=True)
 
 
-def pose_variables(T0, pose_vars, lr_trans, lr_rot, trainable=True):
-    """What Adam moves to refine poses T0 (..., 4, 4) -> its parameter groups at lr_trans (m)
-    and lr_rot (rad), and a function giving the poses they stand for now: the authors'
-    quaternion and world translation started at T0 (the quaternion at lr_rot / 2), or with
-    pose_vars "twist" ours, a twist on the right started at 0, T0 exp(xi)."""
-    if pose_vars == "twist":
-        rho = T0.new_zeros(T0.shape[:-2] + (3,), requires_grad=trainable)  # translation (m)
-        phi = T0.new_zeros(T0.shape[:-2] + (3,), requires_grad=trainable)  # rotation (rad)
-        groups = [{"params": [rho], "lr": lr_trans}, {"params": [phi], "lr": lr_rot}]
-
-        def poses():
-            return T0 @ se3_exp(torch.cat([rho, phi], -1))
-        return groups, poses
-
+def pose_variables(T0, lr_trans, lr_rot, trainable=True):
+    """What Adam moves to refine poses T0 (..., 4, 4), as the authors: a quaternion and the
+    world translation, started at T0 -> their parameter groups at lr_trans (m) and lr_rot / 2
+    (rad, halved for the quaternion), and a function giving the poses they stand for now."""
     q = rotation_to_quaternion(T0[..., :3, :3]).requires_grad_(trainable)
     t = T0[..., :3, 3].clone().requires_grad_(trainable)
     groups = [{"params": [t], "lr": lr_trans}, {"params": [q], "lr": lr_rot / 2}]
@@ -1100,7 +1046,7 @@ def track_steps(model, cfg, K, colour, depth, T_init, gen, iters):
         return
 
     # Adam moves the pose's variables (the preliminaries), not the matrix.
-    groups, pose = pose_variables(T_init, cfg.pose_vars, cfg.track_lr_trans, cfg.track_lr_rot)
+    groups, pose = pose_variables(T_init, cfg.track_lr_trans, cfg.track_lr_rot)
     opt = torch.optim.Adam(groups, betas=cfg.track_betas)
 
     model.requires_grad_(False)  # the map is frozen: no gradients into grids or decoders
@@ -1268,9 +1214,10 @@ def choose_window(cfg, K, keyframes, frame, gen):
 
 
 # %%
-def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
+def map_window(model, cfg, K, frames, gen, *, iters, n_fixed, holes=True):
     """Optimise the map and the poses of the window's Keyframes (oldest first, the first n_fixed
-    held) on map_pixels rays split evenly over them -> poses (B, 4, 4), the last loss."""
+    held) on map_pixels rays split evenly over them -> poses (B, 4, 4), the last loss. `holes`:
+    rays without depth reach the colour term, Eq. (7) (False: they count nowhere, ours)."""
     colours = torch.stack([f.colour for f in frames])  # (B, H, W, 3) uint8
     depths = torch.stack([f.depth_metres() for f in frames])  # (B, H, W) metres
     c2w = torch.stack([f.c2w for f in frames])  # (B, 4, 4)
@@ -1280,7 +1227,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
     every = torch.ones_like(depths, dtype=torch.bool)  # (B, H, W): rays with depth or without
 
     # The poses' variables as in track; frames before n_fixed are held at c2w.
-    pose_groups, pose = pose_variables(c2w, cfg.pose_vars, cfg.map_lr_trans, cfg.map_lr_rot,
+    pose_groups, pose = pose_variables(c2w, cfg.map_lr_trans, cfg.map_lr_rot,
                                        trainable=B > n_fixed)
     free = (torch.arange(B, device=dev) >= n_fixed)[:, None, None]  # (B, 1, 1)
 
@@ -1305,7 +1252,7 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
         rgb_m = colours[fid, v, u].float() / 255  # (R, 3)
         depth_m = depths[fid, v, u]  # (R,)
         loss, _ = frame_loss(model, cfg, K, uv, T[fid], rgb_m, depth_m, gen,
-                             weights=cfg.map_weights, outlier=float("inf"), holes=True)
+                             weights=cfg.map_weights, outlier=float("inf"), holes=holes)
 
         opt.zero_grad()
         loss.backward()
@@ -1316,9 +1263,10 @@ def map_window(model, cfg, K, frames, gen, *, iters, n_fixed):
 
 
 # %%
-def map_keyframe(model, cfg, K, keyframes, frame, gen):
+def map_keyframe(model, cfg, K, keyframes, frame, gen, holes=True):
     """Map the current frame (a Keyframe) over its window, refine the window's poses from the
-    (joint_after + 2)-th keyframe on, and keep the frame as a keyframe. -> its pose, the loss."""
+    (joint_after + 2)-th keyframe on, and keep the frame as a keyframe. -> its pose, the loss.
+    `holes` as map_window's."""
     if not keyframes:  # the first frame: its pose is fixed, the map is learnt from scratch
         frames = [frame]
         iters = cfg.map_iters_first
@@ -1332,7 +1280,8 @@ def map_keyframe(model, cfg, K, keyframes, frame, gen):
         else:
             n_fixed = len(frames)  # too few keyframes yet: the map alone is refined
 
-    poses, loss = map_window(model, cfg, K, frames, gen, iters=iters, n_fixed=n_fixed)
+    poses, loss = map_window(model, cfg, K, frames, gen, iters=iters, n_fixed=n_fixed,
+                             holes=holes)
     for f, pose in zip(frames, poses):
         f.c2w = pose
     keyframes.append(frame)
@@ -1366,13 +1315,14 @@ class Step(NamedTuple):
     track_iters: int = 0
 
 
-def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker=track):
+def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker=track,
+         mapper=map_keyframe):
     """Track every frame (colour (H, W, 3), depth (H, W) from `frames`) from its constant-
     velocity guess, and map every map_every-th (and the last) over a co-visible window, keeping
     it as a keyframe. Frame 0 takes pose T0, the map's origin. A frame that cannot be tracked
     (untracked) keeps its guess, and the next starts there, without Eq. (12)'s velocity: it
-    rests on two poses, and one was not tracked. `tracker` is called as `track` is. Yields a
-    Step a frame."""
+    rests on two poses, and one was not tracked. `tracker` is called as `track` is, `mapper` as
+    `map_keyframe`. Yields a Step a frame."""
     poses = []
     keyframes = []
     why = ""
@@ -1396,7 +1346,7 @@ def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker=track
         is_keyframe = n % cfg.map_every == 0 or n == n_frames - 1
         if is_keyframe and bool((depth > 0).any()):
             frame = make_keyframe(colour, depth, T, depth_scale, n)
-            T, map_loss = map_keyframe(model, cfg, K, keyframes, frame, gen)
+            T, map_loss = mapper(model, cfg, K, keyframes, frame, gen)
             refined = {kf.n: kf.c2w for kf in keyframes}
 
         poses.append(T)
@@ -1907,11 +1857,11 @@ class Run(NamedTuple):
 
 
 # %%
-def run(cfg, scene, out_dir, log=print, tracker=track):
-    """The SLAM loop over a prepared scene, tracking with `tracker` (the paper's by default),
-    writing traj_est.txt and steps.txt (a line a frame, flushed: an interrupted run keeps what
-    it did) and printing a line a frame -> Run, its metrics with the ATE where there is
-    ground truth."""
+def run(cfg, scene, out_dir, log=print, tracker=track, mapper=map_keyframe):
+    """The SLAM loop over a prepared scene, tracking with `tracker` and mapping with `mapper`
+    (the paper's by default), writing traj_est.txt and steps.txt (a line a frame, flushed: an
+    interrupted run keeps what it did) and printing a line a frame -> Run, its metrics with the
+    ATE where there is ground truth."""
     device = pick_device(cfg.device)
     ids = frame_ids(cfg, scene)
     torch.manual_seed(cfg.seed)  # the decoders' initialisation
@@ -1927,7 +1877,7 @@ def run(cfg, scene, out_dir, log=print, tracker=track):
     T0 = torch.tensor(T0, dtype=torch.float32, device=device)
     frames = device_frames(scene, ids, device)
     steps = slam(model, cfg, scene.K, frames, T0, gen, n_frames=len(ids),
-                 depth_scale=scene.depth_scale, tracker=tracker)
+                 depth_scale=scene.depth_scale, tracker=tracker, mapper=mapper)
 
     tracked = []
     done = []
@@ -2146,13 +2096,13 @@ def open_run(args):
     return cfg, scene, out
 
 
-def run_and_save(cfg, scene, out, tracker=track, tools=None):
+def run_and_save(cfg, scene, out, tracker=track, tools=None, mapper=map_keyframe):
     """config.json (cfg, and the settings of the tools that run, {name: dict}), then run, then
     metrics.json and map.pt -> the metrics."""
     os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "tools": tools or {}})
 
-    result = run(cfg, scene, out, tracker=tracker)
+    result = run(cfg, scene, out, tracker=tracker, mapper=mapper)
 
     result.metrics["scene"] = os.path.abspath(scene.path)  # for the tools in data/
     write_json(os.path.join(out, "metrics.json"), result.metrics)

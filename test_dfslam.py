@@ -39,6 +39,7 @@ import blend  # noqa: E402  (data/blend.py)
 import evaluate  # noqa: E402  (data/evaluate.py)
 import figures  # noqa: E402  (data/figures.py)
 import lm_tracker  # noqa: E402  (data/lm_tracker.py)
+import ours  # noqa: E402  (data/ours.py)
 import reconstruct  # noqa: E402  (data/reconstruct.py)
 
 TINY = os.path.join(HERE, "data", "tiny")
@@ -312,13 +313,13 @@ def test_the_rotation_rates_are_the_authors_quaternion_rates_in_radians():
 def test_se3_exp_matches_closed_form_and_passes_gradcheck():
     xi = torch.tensor([0.1, -0.2, 0.3, 0.4, -0.1, 0.25], dtype=torch.float64)
     xi.requires_grad_()
-    torch.testing.assert_close(dfslam.se3_exp(xi), rodrigues(xi.detach()))
-    assert torch.autograd.gradcheck(dfslam.se3_exp, (xi,))
+    torch.testing.assert_close(lm_tracker.se3_exp(xi), rodrigues(xi.detach()))
+    assert torch.autograd.gradcheck(lm_tracker.se3_exp, (xi,))
 
     T0 = rodrigues(torch.tensor([1.0, 2, 3, 0.3, 0.2, 0.1], dtype=torch.float64))
 
     def moved(x):
-        return T0 @ dfslam.se3_exp(x)
+        return T0 @ lm_tracker.se3_exp(x)
     assert torch.autograd.gradcheck(moved, (xi,))
 
 
@@ -339,14 +340,14 @@ def test_se3_exp_is_the_matrix_exponential_well_above_its_series_threshold(theta
                                  [c, 0, -a, y],
                                  [-b, a, 0, z],
                                  [0, 0, 0, 0]], dtype=torch.float64)
-    torch.testing.assert_close(dfslam.se3_exp(xi), torch.linalg.matrix_exp(twist),
+    torch.testing.assert_close(lm_tracker.se3_exp(xi), torch.linalg.matrix_exp(twist),
                                atol=1e-12, rtol=0)
 
 
 def pose_step(T, rng):
     """One frame's pose update as the loop makes it: T exp(xi) for a small random xi, in float32."""
     xi = torch.tensor(rng.normal(size=6) * 0.01, dtype=torch.float32)  # ~1 cm, ~0.6 degrees
-    return T @ dfslam.se3_exp(xi)
+    return T @ lm_tracker.se3_exp(xi)
 
 
 def rotation_error_after_a_chain(tracked, project):
@@ -1117,7 +1118,7 @@ def test_tracking_recovers_a_displaced_pose_and_keeps_it_on_se3(tiny_model):
     start that is not a rotation (scaled by 1 %) comes back as one."""
     scene, cfg, model = tiny_model
     colour, depth, gt = tiny_frame(scene, 0)
-    start = gt @ dfslam.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
+    start = gt @ lm_tracker.se3_exp(torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01]))
     cfg = dataclasses.replace(cfg, track_iters=40)
     g = torch.Generator().manual_seed(0)
     T, _, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
@@ -1166,16 +1167,6 @@ def test_tracking_draws_pixels_clear_of_its_border_and_the_border_scales(tiny_mo
     assert min(u.min(), v.min()) == 6
 
 
-def pose_increment(T, T1):
-    """xi = (rho, phi) of T^-1 T1, to first order in phi."""
-    D = torch.linalg.inv(T).double() @ T1.double()
-    R = D[:3, :3]
-    skew = R - R.T  # 2 [phi]_x to first order
-    phi = torch.stack([skew[2, 1], skew[0, 2], skew[1, 0]]) / 2
-    rho = D[:3, 3] - 0.5 * torch.linalg.cross(phi, D[:3, 3])
-    return rho, phi
-
-
 def test_quaternions_make_scipys_rotations_and_come_back_with_their_largest_part_positive():
     """quaternion_to_rotation against scipy (real first here, last there), for unnormalised q
     too; rotation_to_quaternion inverts it, up to the sign, which makes the largest component
@@ -1206,14 +1197,13 @@ def quaternion_step(T0, T1, step):
     return False
 
 
-def second_poses(tiny_model, spy, pose_vars):
+def second_poses(tiny_model, spy):
     """The poses the second iteration renders at, with pose rates 0.003 / 0.007 (tracking) and
     0.004 / 0.009 (mapping): -> the start T, tracking's pose, and the mapping window's per-ray
     poses (the first frame held, the second free from ray map_pixels // 2 on)."""
     scene, cfg, model = tiny_model
     cfg = dataclasses.replace(
         cfg,
-        pose_vars=pose_vars,
         track_iters=2,
         map_iters=2,
         track_lr_trans=0.003,
@@ -1240,25 +1230,12 @@ def test_each_pose_learning_rate_moves_its_own_variables_by_it(tiny_model, spy):
     pose has the camera centre moved by lr_trans along each world axis and the quaternion's
     four components by lr_rot / 2 (the authors' variables): in tracking and in mapping, where
     the window's first frame is held."""
-    T, tracked, free = second_poses(tiny_model, spy, "quaternion")
+    T, tracked, free = second_poses(tiny_model, spy)
     assert np.allclose((tracked[:3, 3] - T[:3, 3]).abs(), 0.003, rtol=0.05)
     assert quaternion_step(T, tracked, 0.0035)
     assert not quaternion_step(T, tracked, 0.007)
     assert np.allclose((free[:3, 3] - T[:3, 3]).abs(), 0.004, rtol=0.05)
     assert quaternion_step(T, free, 0.0045)
-
-
-def test_each_pose_learning_rate_moves_its_own_half_of_the_twist(tiny_model, spy):
-    """With pose_vars "twist" (ours), the second iteration's pose is T exp(xi) with |rho_k| =
-    lr_trans and |phi_k| = lr_rot: in tracking and in mapping, where the window's first frame
-    is held."""
-    T, tracked, free = second_poses(tiny_model, spy, "twist")
-    rho, phi = pose_increment(T, tracked)
-    assert np.allclose(rho.abs(), 0.003, rtol=0.05)
-    assert np.allclose(phi.abs(), 0.007, rtol=0.05)
-    rho, phi = pose_increment(T, free)
-    assert np.allclose(rho.abs(), 0.004, rtol=0.05)
-    assert np.allclose(phi.abs(), 0.009, rtol=0.05)
 
 
 def test_a_frame_that_sees_nothing_inside_the_bound_keeps_its_guess_and_says_so(tiny_model):
@@ -1659,7 +1636,7 @@ def test_a_ray_without_depth_sends_gradients_through_its_points_not_its_depths(d
     gen = torch.Generator().manual_seed(0)
     uv = torch.randint(0, 48, (20, 2), generator=gen)
     xi = torch.zeros(6, requires_grad=True)
-    c2w = (torch.eye(4) @ dfslam.se3_exp(xi)).expand(20, 4, 4)
+    c2w = (torch.eye(4) @ lm_tracker.se3_exp(xi)).expand(20, 4, 4)
     depth = torch.zeros(20)  # no ray has depth
     rgb = torch.rand(20, 3, generator=gen)
     rays_o, rays_d = dfslam.pixel_rays(uv.float(), K_SMALL, c2w)
@@ -3167,7 +3144,7 @@ def lm_problem(tiny_model, dtype=torch.float32, **changes):
     z = dfslam.sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
                         halfwidth=cfg.surf_halfwidth, tr=cfg.tr, gen=g)
     off = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01], dtype=dtype)
-    T = gt.to(dtype) @ dfslam.se3_exp(off)
+    T = gt.to(dtype) @ lm_tracker.se3_exp(off)
     return cfg, scene.K, uv, T, z, rgb_m, depth_m
 
 
@@ -3231,7 +3208,7 @@ def central_differences(model, cfg, K, uv, T, z, rgb_m, depth_m, h):
         e = torch.zeros(6, dtype=T.dtype)
         e[k] = h
         ends = []
-        for T_end in (T @ dfslam.se3_exp(e), T @ dfslam.se3_exp(-e)):
+        for T_end in (T @ lm_tracker.se3_exp(e), T @ lm_tracker.se3_exp(-e)):
             lin = lm_tracker.linearise(model, cfg, K, uv, T_end, z, rgb_m, depth_m, FLAT)
             ends.append(lin.residuals())
         columns.append((ends[0] - ends[1]) / (2 * h))
@@ -3304,7 +3281,7 @@ def frame0_map(tiny_model):
 def displaced_start(gt):
     """frame 0's true pose moved 1.5 cm and 1.2 degrees: where the LM tests start."""
     xi = torch.tensor([0.01, -0.008, 0.008, 0.015, -0.015, 0.01])
-    return gt @ dfslam.se3_exp(xi)
+    return gt @ lm_tracker.se3_exp(xi)
 
 
 def test_levenberg_marquardt_returns_to_the_true_pose_from_1_5_cm_off(frame0_map, spy):
@@ -3679,6 +3656,114 @@ def test_the_lm_commands_help_lists_every_flag_of_dfslams_and_ours(capsys):
         for f in dataclasses.fields(cls):
             assert "--" + f.name.replace("_", "-") in text, f.name
     assert "ours: tracking (data/lm_tracker.py)" in text  # LMConfig's section, its group
+
+
+# ---- ours, composed (data/ours.py) ----------------------------------------------------------
+@pytest.mark.parametrize("holes", [True, False])
+def test_every_mapping_call_takes_the_mappers_holes_and_tracking_never_sees_them(spy, holes):
+    """dfslam.slam with ours's mapper: every mapping call's frame_loss (frame 0's, the windows)
+    gets map_holes; tracking's always holes=False. The default mapper is the paper's (True)."""
+    assert inspect.signature(dfslam.slam).parameters["mapper"].default is dfslam.map_keyframe
+    assert inspect.signature(dfslam.map_keyframe).parameters["holes"].default is True
+    scene = dfslam.load_scene(TINY)
+    cfg = dfslam.as_config({**scene.config, "map_iters_first": 2, "map_iters": 1,
+                            "track_iters": 1, "map_every": 2, "device": "cpu"})
+    scene = dfslam.prepare_scene(scene, cfg)
+    calls = spy("frame_loss")
+    windows = spy("map_window")
+    mapper = ours.mapper(ours.OursConfig(map_holes=holes))
+    cpu = torch.device("cpu")
+    model = dfslam.scene_model(cfg, scene.bound, cpu)
+    frames = dfslam.device_frames(scene, list(range(5)), cpu)
+    T0 = torch.tensor(scene.poses[0], dtype=torch.float32)
+    steps = dfslam.slam(model, cfg, scene.K, frames, T0, torch.Generator().manual_seed(0),
+                        n_frames=5, depth_scale=scene.depth_scale, mapper=mapper)
+    assert len(list(steps)) == 5
+    mapping = [c for c in calls if c["weights"] == cfg.map_weights]
+    tracking = [c for c in calls if c["weights"] == cfg.track_weights]
+    assert [len(w["frames"]) for w in windows] == [1, 2, 3]  # frames 0, 2, 4
+    assert len(mapping) == 2 + 1 + 1 and len(tracking) == 4
+    assert all(c["holes"] is holes for c in mapping)
+    assert all(not c.get("holes", False) for c in tracking)
+
+
+def test_mapping_without_holes_leaves_rays_without_depth_out_of_every_term(tiny_model):
+    """frame_loss with holes=False: what a ray without depth measured (its colour) changes no
+    term; with holes=True it changes the colour term, Eq. (7), and that one only."""
+    scene, cfg, model = tiny_model
+    colour, depth, T = tiny_frame(scene, 2)
+    g = torch.Generator().manual_seed(3)
+    uv = dfslam.sample_pixels(torch.ones_like(depth, dtype=torch.bool)[None], 400, 1.0, g)[0]
+    u, v = uv.unbind(-1)
+    depth_m = depth[v, u].clone()
+    depth_m[::3] = 0  # a third of the rays without depth
+    rgb_m = colour[v, u].float() / 255
+    other = rgb_m.clone()
+    other[::3] = 1 - other[::3]  # their colours changed
+
+    def terms(measured, holes):
+        c2w = T.expand(len(uv), 4, 4)
+        _, parts = dfslam.frame_loss(model, cfg, scene.K, uv, c2w, measured, depth_m,
+                                     torch.Generator().manual_seed(5), weights=cfg.map_weights,
+                                     outlier=float("inf"), holes=holes)
+        return parts
+
+    assert terms(rgb_m, False) == terms(other, False)
+    holed = terms(rgb_m, True)
+    changed = terms(other, True)
+    assert holed.colour != changed.colour
+    assert holed._replace(colour=0) == changed._replace(colour=0)
+
+
+def tiny_depths():
+    """data/tiny's depth images, as stored (F, H, W)."""
+    files = sorted(f for f in os.listdir(os.path.join(TINY, "results")) if f.startswith("depth"))
+    return np.stack([iio.imread(os.path.join(TINY, "results", f)) for f in files])
+
+
+def test_the_ours_command_is_lm_tracking_with_our_mapping_and_says_so_in_config_json(
+        spy, tmp_path, capsys):
+    """data/ours.py: LM tracks (lm_tracker's settings), every mapping call gets map_holes (False
+    by default), config.json holds both tools' settings; --map-holes true maps as the paper,
+    the same bytes as data/lm_tracker.py, and so does the default on tiny, whose every pixel has
+    a depth."""
+    flags = ["--scene", TINY, "--frames", "5", "--map-iters-first", "5", "--map-iters", "1",
+             "--device", "cpu", "--lm-iters", "2"]
+    assert lm_tracker.main([*flags, "--out", str(tmp_path / "lm")]) == 0
+    steps = spy("track_lm", module=lm_tracker)
+    windows = spy("map_window")
+    assert ours.main([*flags, "--out", str(tmp_path / "ours")]) == 0
+    assert [c["iters"] for c in steps] == [2] * 4
+    assert windows and all(c["holes"] is False for c in windows)
+    assert "ATE RMSE" in capsys.readouterr().out
+    tools = json.load(open(tmp_path / "ours" / "config.json"))["tools"]
+    assert tools["ours"] == {"map_holes": False}
+    assert tools["lm_tracker"]["lm_iters"] == 2
+
+    assert ours.main([*flags, "--out", str(tmp_path / "paper_map"), "--map-holes", "true"]) == 0
+    same = open(tmp_path / "lm" / "traj_est.txt").read()
+    assert open(tmp_path / "paper_map" / "traj_est.txt").read() == same
+    assert (dfslam.load_scene(TINY).depth_scale, (tiny_depths() == 0).sum()) == (6553.5, 0)
+    assert open(tmp_path / "ours" / "traj_est.txt").read() == same  # no ray lacks depth
+
+
+def test_the_ours_command_takes_scene_json_tools_lists_every_flag_and_refuses_bad_input(
+        tmp_path, capsys):
+    """scene.json's tools "ours" sets map_holes (a flag overrides it); --help lists every flag
+    of the three settings; an unknown key exits 2 with one line naming the file."""
+    text = help_of(ours.main, capsys)
+    for cls in (dfslam.Config, lm_tracker.LMConfig, ours.OursConfig):
+        for f in dataclasses.fields(cls):
+            assert "--" + f.name.replace("_", "-") in text, f.name
+    scene = dfslam.load_scene(TINY)._replace(tools={"ours": {"map_holes": True}})
+    assert ours.lm_tracker.tool_settings(ours.OursConfig, "ours", scene, {}).map_holes
+    flag = ours.lm_tracker.tool_settings(ours.OursConfig, "ours", scene, {"map_holes": False})
+    assert not flag.map_holes
+    bad = str(copy_tiny(tmp_path / "s", 3, tiny_meta(tools={"ours": {"holes": 1}})))
+    assert ours.main(["--scene", bad, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "ours's settings: unknown key(s) ['holes']" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("args,message", [
@@ -5118,7 +5203,7 @@ def test_slow_tracking_recovers_a_perturbed_pose(tiny_run):
     model, cfg, _ = reconstruct.load_map(os.path.join(out, "map.pt"))
     colour, depth, gt = tiny_frame(scene, 20)
     xi = torch.tensor([0.015, -0.01, 0.01, 0.02, -0.025, 0.015])  # 2.06 cm, 2.07 degrees
-    start = gt @ dfslam.se3_exp(xi)
+    start = gt @ lm_tracker.se3_exp(xi)
     assert (start - gt)[:3, 3].norm() >= 0.02
     cfg = dataclasses.replace(cfg, track_iters=120)
     g = torch.Generator().manual_seed(0)
@@ -5220,6 +5305,25 @@ def test_tum_association_with_jittered_stamps_missing_depth_and_missing_poses(tm
     assert scene.depth_scale == 5000.0
     assert scene.K == (72.0, 72.0, 47.5, 35.5)
     assert f"wrote {len(kept)} frames" in capsys.readouterr().out
+
+
+def test_a_tum_segment_is_the_whole_conversions_frames_from_start_on(tmp_path):
+    """--start 5 --frames 6: frames 5-10 of the whole conversion (after its first frame with a
+    pose), their stamps, poses and images."""
+    prepare = data_script("prepare_tum")
+    write_tum(tmp_path / "rec", 20, drop_pose=(0, 1))
+    prepare.convert([str(tmp_path / "rec"), str(tmp_path / "whole")])
+    prepare.convert([str(tmp_path / "rec"), str(tmp_path / "part"), "--start", "5",
+                     "--frames", "6"])
+    whole = dfslam.load_scene(str(tmp_path / "whole"))
+    part = dfslam.load_scene(str(tmp_path / "part"))
+    assert part.timestamps == whole.timestamps[5:11]
+    assert np.array_equal(part.poses, whole.poses[5:11])
+    for k in range(6):
+        for name in (f"frame{k:06d}.png", f"depth{k:06d}.png"):
+            theirs = name.replace(f"{k:06d}", f"{k + 5:06d}")
+            assert np.array_equal(iio.imread(tmp_path / "part" / "results" / name),
+                                  iio.imread(tmp_path / "whole" / "results" / theirs))
 
 
 def test_tum_quaternion_is_scalar_last_as_scipy_reads_it(tmp_path):

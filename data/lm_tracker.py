@@ -141,6 +141,47 @@ def noise_weights(depth_m, geo, noise):
 
 
 # %%
+def hat(xi):
+    """se(3) twist (..., 6) = (rho, phi) -> 4x4 matrix [[phi^, rho], [0, 0]]."""
+    x, y, z, a, b, c = xi.unbind(-1)
+    o = torch.zeros_like(a)
+    rows = [[o, -c, b, x],
+            [c, o, -a, y],
+            [-b, a, o, z],
+            [o, o, o, o]]
+    return torch.stack([torch.stack(row, -1) for row in rows], -2)  # (..., 4, 4)
+
+
+def se3_exp(xi):
+    """Exponential map of se(3), (..., 6) -> (..., 4, 4): a pose increment applied on the right,
+    T = T0 exp(xi), in closed form (Rodrigues), so that no step waits for the host:
+    R = I + A Phi + B Phi^2, t = (I + B Phi + C Phi^2) rho, Phi = phi^ and theta = |phi|."""
+    rho = xi[..., :3, None]  # (..., 3, 1)
+    phi_hat = hat(xi)[..., :3, :3]  # (..., 3, 3)
+    theta2 = (xi[..., 3:] ** 2).sum(-1)[..., None, None]  # (..., 1, 1)
+
+    # A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3 with t = theta. Below
+    # t = 0.5, their Taylor series: exact in float32 and smooth at t = 0, where every step
+    # starts. Above, the closed forms, with theta = 1 where they go unused (no 0 / 0 in a
+    # gradient).
+    t2 = theta2
+    small = t2 < 0.25
+    theta = torch.where(small, torch.ones_like(t2), t2).sqrt()
+    a_series = 1 - t2 / 6 + t2 ** 2 / 120 - t2 ** 3 / 5040 + t2 ** 4 / 362880
+    b_series = 1 / 2 - t2 / 24 + t2 ** 2 / 720 - t2 ** 3 / 40320 + t2 ** 4 / 3628800
+    c_series = 1 / 6 - t2 / 120 + t2 ** 2 / 5040 - t2 ** 3 / 362880 + t2 ** 4 / 39916800
+    a = torch.where(small, a_series, torch.sin(theta) / theta)
+    b = torch.where(small, b_series, (1 - torch.cos(theta)) / theta ** 2)
+    c = torch.where(small, c_series, (theta - torch.sin(theta)) / theta ** 3)
+
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
+    phi_hat2 = phi_hat @ phi_hat
+    R = eye + a * phi_hat + b * phi_hat2
+    V = eye + b * phi_hat + c * phi_hat2
+    return dfslam.rigid(R, (V @ rho)[..., 0])
+
+
+# %%
 class Linearised(NamedTuple):
     """Eq. (11)'s residuals at a pose, with what their Jacobian needs: per ray, colour's three
     (R, 3) and depth's one (R,), kept apart so that each row's backward pass runs through its
@@ -346,7 +387,7 @@ def lm_steps(model, cfg, lm, K, colour, depth, T_init, gen, iters):
                 continue
 
             delta = shortened(delta, lm.lm_max_trans, lm.lm_max_rot)
-            T_new = dfslam.orthonormalize(T @ dfslam.se3_exp(delta))
+            T_new = dfslam.orthonormalize(T @ se3_exp(delta))
             trial = linearise(model, cfg, K, uv, T_new, z_vals, rgb_m, depth_m, noise, masks)
             r_new = trial.residuals()
             loss_new = r_new.square().sum()
@@ -427,20 +468,31 @@ def make_tracker(lm):
 
 
 # %%
+def pop_fields(args, cls):
+    """The flags given (a dict of parsed flags, emptied of them) that set fields of cls."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    return {k: args.pop(k) for k in names if k in args}
+
+
+def tool_settings(cls, name, scene, flags):
+    """The settings (a cls) of the tool `name` in a run: scene.json's "tools" -> name, then the
+    flags (a dict)."""
+    values = {**(scene.tools or {}).get(name, {}), **flags}
+    source = f"{scene.path}/scene.json's tools and the flags: {name}'s settings"
+    return dfslam.as_settings(cls, values, source)
+
+
 def settings(scene, flags):
     """The LMConfig of a run: scene.json's "tools" -> "lm_tracker", then the flags (a dict)."""
-    values = {**(scene.tools or {}).get("lm_tracker", {}), **flags}
-    source = f"{scene.path}/scene.json's tools and the flags: lm_tracker's settings"
-    lm = dfslam.as_settings(LMConfig, values, source)
-    return check(lm, source)
+    lm = tool_settings(LMConfig, "lm_tracker", scene, flags)
+    return check(lm, f"{scene.path}/scene.json's tools and the flags: lm_tracker's settings")
 
 
 def main(argv=None):
     ap = dfslam.build_parser("dfslam.py's loop with our Levenberg-Marquardt tracker.")
     dfslam.add_flags(ap, LMConfig)
     args = vars(ap.parse_args(argv))
-    names = [f.name for f in dataclasses.fields(LMConfig)]
-    flags = {k: args.pop(k) for k in names if k in args}
+    flags = pop_fields(args, LMConfig)
     try:
         cfg, scene, out = dfslam.open_run(args)
         lm = settings(scene, flags)

@@ -4,6 +4,7 @@ reads, once:
 
     python data/prepare_tum.py Datasets/TUM/rgbd_dataset_freiburg1_desk data/fr1_desk
     python dfslam.py --scene data/fr1_desk
+    python data/prepare_tum.py SRC data/fr1_rpy_240 --start 240 --frames 121   # a segment
 
 SRC holds rgb.txt and depth.txt ('timestamp filename' lines), the images they name, and
 optionally groundtruth.txt ('timestamp tx ty tz qx qy qz qw', quaternion scalar-last, camera-to-
@@ -11,6 +12,7 @@ world). What it does:
 - each RGB frame takes the nearest depth frame within 0.08 s (the peers' tolerance) or is left
   out, and the nearest ground-truth pose within 0.08 s, else a row of NaN (pose unknown); frames
   before the first one with a pose are left out, since frame 0's pose is the map's origin;
+  `--start S --frames N` keeps frames S to S + N - 1 of the rest, their stamps the recording's;
 - the camera is TUM's calibration for freiburg1/2/3 when the folder's name says which; for
   other recordings it comes from SRC/scene.json ({"fx", "fy", "cx", "cy", "depth_scale",
   optional "distortion": [k1, k2, p1, p2, k3], "bound"}) or from the flags;
@@ -19,7 +21,7 @@ world). What it does:
   traj_est.txt pairs with groundtruth.txt in `evo_ape tum`. TUM also advises, for its registered
   depth, the ROS default camera without undistortion (`--camera 525 525 319.5 239.5 --distortion
   0 0 0 0 0`); that is not the default here, since the authors' configs use the calibration;
-- with ground truth and no bound given, the bound is the box the whole sequence's measured
+- with ground truth and no bound given, the bound is the box the converted frames' measured
   surface fills at the ground-truth poses (surface_bound), as the authors set one by hand per
   sequence; without ground truth none is written and dfslam.py estimates one from frame 0, which
   a camera that turns away soon leaves (fr1/rpy: 64 % of frame 36's surface lies outside it);
@@ -171,9 +173,9 @@ def read_poses(path, t_rgb):
     return poses
 
 
-def read_sequence(src, frames):
-    """rgb.txt, depth.txt and groundtruth.txt associated: the first `frames` (0: all) RGB frames
-    with a depth frame, from the first one with a pose on."""
+def read_sequence(src, frames, start=0):
+    """rgb.txt, depth.txt and groundtruth.txt associated: `frames` (0: all) RGB frames with a
+    depth frame, from the start-th of those from the first one with a pose on."""
     stamps, t_rgb, rgb = read_list(os.path.join(src, "rgb.txt"), 2)
     _, t_dep, dep = read_list(os.path.join(src, "depth.txt"), 2)
     j, gap = nearest(t_rgb, t_dep)
@@ -188,9 +190,10 @@ def read_sequence(src, frames):
         keep = keep[first:]
         poses = poses[first:]
 
-    keep = keep[:frames or None]
+    end = start + frames if frames else None
+    keep = keep[start:end]
     if poses is not None:
-        poses = poses[:len(keep)]
+        poses = poses[start:end]
     return Sequence(
         stamps=[stamps[i] for i in keep],
         colour_files=[os.path.join(src, rgb[i][0]) for i in keep],
@@ -358,7 +361,9 @@ def convert(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("src")
     ap.add_argument("dst")
-    ap.add_argument("--frames", type=int, default=0, help="convert the first N frames (0: all)")
+    ap.add_argument("--frames", type=int, default=0, help="convert N frames (0: all)")
+    ap.add_argument("--start", type=int, default=0,
+                    help="from frame S on (0: the first with a pose): a segment, frames S..S+N-1")
     ap.add_argument("--camera", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"))
     ap.add_argument("--distortion", type=float, nargs=5, metavar=("K1", "K2", "P1", "P2", "K3"))
     ap.add_argument("--depth-scale", type=float,
@@ -371,7 +376,7 @@ def convert(argv):
         raise BadInput(f"{args.src}: no such folder")
 
     camera = camera_of(args.src, args)
-    sequence = read_sequence(args.src, args.frames)
+    sequence = read_sequence(args.src, args.frames, args.start)
     check(args.src, sequence)
 
     bound = camera.bound
