@@ -40,7 +40,8 @@ import torch
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
 import blend  # noqa: E402  (beside this file)
 import figures  # noqa: E402  (beside this file)
@@ -56,13 +57,18 @@ def sample_surface(verts, faces, n, seed):
     a = verts[faces[:, 0]]  # (F, 3) each corner
     b = verts[faces[:, 1]]
     c = verts[faces[:, 2]]
-    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    tri = rng.choice(len(faces), n, p=area / area.sum())
+    normal = np.cross(b - a, c - a)  # (F, 3), twice the area long
+    area = np.linalg.norm(normal, axis=1)
+    share = area / area.sum()
+    tri = rng.choice(len(faces), n, p=share)
 
     # Uniform on a triangle: sqrt of one uniform number picks the distance from corner a.
     r1 = np.sqrt(rng.random((n, 1)))
     r2 = rng.random((n, 1))
-    return a[tri] * (1 - r1) + b[tri] * (r1 * (1 - r2)) + c[tri] * (r1 * r2)
+    wa = 1 - r1
+    wb = r1 * (1 - r2)
+    wc = r1 * r2
+    return a[tri] * wa + b[tri] * wb + c[tri] * wc
 
 
 def mesh_metrics(rec, gt, n, seed, threshold):
@@ -122,8 +128,13 @@ def mesh_scores(run_dir, run, gt, mesh=None):
     path = mesh or os.path.join(run_dir, "mesh.ply")
     rec_verts, rec_faces, _ = reconstruct.read_ply(path)
     need(len(rec_faces), f"{path}: no faces (the map holds no surface)")
-    return mesh_metrics((rec_verts, rec_faces), gt.mesh, run.ev.mesh_samples, run.cfg.seed,
-                        run.ev.comp_threshold)
+    return mesh_metrics(
+        (rec_verts, rec_faces),
+        gt.mesh,
+        run.ev.mesh_samples,
+        run.cfg.seed,
+        run.ev.comp_threshold,
+    )
 
 
 # %% [markdown]
@@ -147,8 +158,10 @@ def project_faces(verts, faces, c2w, K, near):
     more than `near` -> their indices (F',), corners' depths z (F', 3) and pixel coordinates u,
     v (F', 3) through K = (fx, fy, cx, cy)."""
     fx, fy, cx, cy = K
-    offsets = torch.as_tensor(verts, dtype=torch.float64) - torch.as_tensor(c2w[:3, 3])
-    p = offsets @ torch.as_tensor(c2w[:3, :3])  # camera coordinates (V, 3)
+    points = torch.as_tensor(verts, dtype=torch.float64)  # (V, 3)
+    centre = torch.as_tensor(c2w[:3, 3])
+    rotation = torch.as_tensor(c2w[:3, :3])
+    p = (points - centre) @ rotation  # camera coordinates (V, 3)
     tri = p[torch.as_tensor(faces)]  # (F, 3 corners, 3)
     keep = (tri[..., 2] > near).all(1)
     tri = tri[keep]
@@ -200,9 +213,10 @@ def rasterize(verts, faces, c2w, K, H, W, near=1e-3, chunk=1 << 22):
         pv = v0[f] + k // width[f]
 
         # Barycentric coordinates of the pixel centre in the projected triangle.
-        a = torch.stack([u[f, 0], v[f, 0]], -1)
-        e1 = torch.stack([u[f, 1], v[f, 1]], -1) - a  # (P, 2)
-        e2 = torch.stack([u[f, 2], v[f, 2]], -1) - a
+        corners = torch.stack([u[f], v[f]], -1)  # (P, 3, 2)
+        a = corners[:, 0]
+        e1 = corners[:, 1] - a  # (P, 2)
+        e2 = corners[:, 2] - a
         q = torch.stack([pu, pv], -1) - a
         det = cross2(e1, e2)
         b1 = cross2(q, e2) / det
@@ -210,7 +224,8 @@ def rasterize(verts, faces, c2w, K, H, W, near=1e-3, chunk=1 << 22):
         b0 = 1 - b1 - b2
         inside = (b0 >= 0) & (b1 >= 0) & (b2 >= 0) & (det != 0)
 
-        inv_z = b0 / z[f, 0] + b1 / z[f, 1] + b2 / z[f, 2]  # perspective-correct
+        zf = z[f]  # (P, 3) the corners' depths
+        inv_z = b0 / zf[:, 0] + b1 / zf[:, 1] + b2 / zf[:, 2]  # perspective-correct
         depth = torch.where(inside, 1 / inv_z, torch.inf)
         pix = (pv * W + pu).long()
         best.scatter_reduce_(0, pix, depth, "amin")
@@ -304,8 +319,16 @@ def table1_depth(run_dir, run, gt, log=None):
     """Table 1's depth L1 of the run's mesh.ply against the ground truth gt (GroundTruth) ->
     {"mesh_depth_l1_cm", "mesh_depth_views"}."""
     rec = reconstruct.read_ply(os.path.join(run_dir, "mesh.ply"))[:2]
-    l1, kept, drawn = mesh_depth_l1(rec, gt.full, gt.seen, gt.views, run.scene.K, run.ev,
-                                    run.cfg.seed, log)
+    l1, kept, drawn = mesh_depth_l1(
+        rec,
+        gt.full,
+        gt.seen,
+        gt.views,
+        run.scene.K,
+        run.ev,
+        run.cfg.seed,
+        log,
+    )
     print(f"  Table 1's depth L1: {kept} views kept of {drawn} drawn", file=log)
     return {"mesh_depth_l1_cm": l1, "mesh_depth_views": kept}
 
@@ -381,9 +404,13 @@ def foreign_run(scene_dir, traj, mesh, out, settings):
 
     os.makedirs(out, exist_ok=True)
     dfslam.write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
-    metrics = {"scene": os.path.abspath(scene_dir), "n_frames": int(has.sum())}
+    metrics = {
+        "scene": os.path.abspath(scene_dir),
+        "n_frames": int(has.sum()),
+    }
     if scene.poses is not None:
-        ok = has & np.isfinite(scene.poses[ids]).all((1, 2))
+        known = np.isfinite(scene.poses[ids]).all((1, 2))
+        ok = has & known
         est_t = poses[ok, :3, 3]
         gt_t = scene.poses[ids][ok, :3, 3]
         metrics.update(dfslam.ate(est_t, gt_t))
@@ -392,10 +419,12 @@ def foreign_run(scene_dir, traj, mesh, out, settings):
             f.write(dfslam.tum_line(stamps[n], poses[n]) + "\n")
     if mesh:
         verts, faces, colours = reconstruct.read_ply(mesh)
-        views = reconstruct.input_views(scene, np.array(ids)[has], poses[has])
+        posed = np.array(ids)[has]
+        views = reconstruct.input_views(scene, posed, poses[has])
         used, faces = reconstruct.cull_unseen(verts, faces, views, scene.K, cfg.tr)
-        reconstruct.write_ply(os.path.join(out, "mesh.ply"), verts[used], faces,
-                              None if colours is None else colours[used])
+        if colours is not None:
+            colours = colours[used]
+        reconstruct.write_ply(os.path.join(out, "mesh.ply"), verts[used], faces, colours)
     dfslam.write_json(os.path.join(out, "metrics.json"), metrics)
     return metrics
 
@@ -441,8 +470,15 @@ def main(argv=None):
             settings = {k: value for k, value in given.items() if value is not None}
             folder = os.path.dirname(os.path.abspath(args.traj))
             out = args.out or os.path.join(folder, "scored")
-            metrics, why = evaluate_files(args.scene, args.traj, args.mesh, out, settings,
-                                          args.gt_mesh, flags)
+            metrics, why = evaluate_files(
+                args.scene,
+                args.traj,
+                args.mesh,
+                out,
+                settings,
+                args.gt_mesh,
+                flags,
+            )
         else:
             need(args.run, "give a run's folder, or --scene and --traj")
             out = args.run
