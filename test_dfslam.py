@@ -168,7 +168,8 @@ def slow_weights(sdf, beta):
     for r in range(R):
         trans = 1.0
         for i in range(S):
-            alpha = 1 - math.exp(-beta / (1 + math.exp(beta * sdf[r, i].item())))
+            sigma = beta / (1 + math.exp(beta * sdf[r, i].item()))
+            alpha = 1 - math.exp(-sigma)
             w[r, i] = alpha * trans
             trans *= 1 - alpha + 1e-10
     return w
@@ -187,7 +188,9 @@ def rodrigues(xi):
     ], dtype=xi.dtype)
     eye = torch.eye(3, dtype=xi.dtype)
     R = eye + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
-    V = eye + (1 - math.cos(th)) / th * Kx + (th - math.sin(th)) / th * Kx @ Kx
+    k1 = (1 - math.cos(th)) / th
+    k2 = (th - math.sin(th)) / th
+    V = eye + k1 * Kx + k2 * Kx @ Kx
     T = torch.eye(4, dtype=xi.dtype)
     T[:3, :3] = R
     T[:3, 3] = V @ rho
@@ -366,7 +369,8 @@ def rotation_error_after_a_chain(tracked, project):
             T = dfslam.orthonormalize(T)  # as track returns it
         poses.append(T)
     R = poses[-1][:3, :3].double()
-    return (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max().item()
+    gap = R.T @ R - torch.eye(3, dtype=torch.float64)
+    return gap.abs().max().item()
 
 
 def test_a_3000_frame_chain_of_pose_updates_stays_orthonormal():
@@ -483,7 +487,8 @@ def test_jitter_draws_each_sample_on_its_own_within_its_interval():
 
     frac = (jittered - lo) / (hi - lo)  # (4000, 6), each in [0, 1]
     assert (frac.std(-1) > 1e-3).all()  # every ray's own, not one shift
-    neighbours = torch.corrcoef(torch.stack([frac[:, :-1].flatten(), frac[:, 1:].flatten()]))
+    pairs = torch.stack([frac[:, :-1].flatten(), frac[:, 1:].flatten()])
+    neighbours = torch.corrcoef(pairs)
     assert abs(neighbours[0, 1]) < 0.05
     assert abs(frac.mean() - 0.5) < 0.01
     assert abs(frac.var() - 1 / 12) < 0.005  # uniform's variance
@@ -537,7 +542,9 @@ def test_the_basis_features_jump_at_a_tile_border_and_are_smooth_within_a_tile()
     eps = 1e-4
     border = lo[2].item() + period  # the first border along z
     z = torch.tensor([border - 2 * eps, border - eps, border + eps])
-    x = torch.stack([torch.full((3,), 0.1), torch.full((3,), 0.2), z], -1)  # (3, 3)
+    x0 = torch.full((3,), 0.1)
+    y0 = torch.full((3,), 0.2)
+    x = torch.stack([x0, y0, z], -1)  # (3, 3)
     with torch.no_grad():
         b = model.geo.basis_features(x)[:, finest]
         f = model.geo(x)
@@ -547,8 +554,10 @@ def test_the_basis_features_jump_at_a_tile_border_and_are_smooth_within_a_tile()
     assert across > 1e-3
     assert across > 100 * within
     # and so do the feature f = b c and the TSDF s decoded from it
-    assert (f[2] - f[1]).abs().max() > 100 * (f[1] - f[0]).abs().max()
-    assert (s[2] - s[1]).abs() > 10 * (s[1] - s[0]).abs()
+    jump = (f[2] - f[1]).abs().max()
+    assert jump > 100 * (f[1] - f[0]).abs().max()
+    jump = (s[2] - s[1]).abs()
+    assert jump > 10 * (s[1] - s[0]).abs()
 
 
 def test_eq_2s_opacity_at_s_in_units_of_tr_and_why_not_in_metres():
@@ -605,7 +614,8 @@ def test_4_or_2_channel_atoms_are_cosine_atoms_0_2_4_6_or_0_4_none_varying_along
 
 
 def test_feature_is_basis_times_coefficient_and_sdf_is_eq1():
-    model = dfslam.SceneModel(small_cfg(), [[-1, 1], [-1, 1.5], [0, 2]]).double()
+    bound = [[-1, 1], [-1, 1.5], [0, 2]]
+    model = dfslam.SceneModel(small_cfg(), bound).double()
     g = torch.Generator().manual_seed(2)
     for p in model.parameters():
         p.data = torch.randn(p.shape, generator=g, dtype=torch.float64)
@@ -705,7 +715,8 @@ def test_single_level_basis_keeps_the_parameter_budget():
     assert abs(n_params(single) - n_params(full)) / n_params(full) < 0.05
 
     def cell(model):  # the finest level's cell: its period over its cells
-        return (model.geo.periods[-1] / (model.geo.basis[-1].shape[-1] - 1)).item()
+        cells = model.geo.basis[-1].shape[-1] - 1
+        return (model.geo.periods[-1] / cells).item()
     assert abs(cell(single) / cell(full) - 1) < 0.05
 
 
@@ -1122,7 +1133,9 @@ def test_tracking_recovers_a_displaced_pose_and_keeps_it_on_se3(tiny_model):
     cfg = dataclasses.replace(cfg, track_iters=40)
     g = torch.Generator().manual_seed(0)
     T, _, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
-    assert (T - gt)[:3, 3].norm() < 0.5 * (start - gt)[:3, 3].norm()
+    after = (T - gt)[:3, 3].norm()
+    before = (start - gt)[:3, 3].norm()
+    assert after < 0.5 * before
 
     bent = gt.clone()
     bent[:3, :3] *= 1.01
@@ -1283,7 +1296,8 @@ def test_a_run_whose_frames_see_nothing_warns_once_naming_the_bound(tmp_path):
     tracked frame keeps its guess with 'out of bound' on its line, and one warning names the
     bound."""
     scene = dfslam.load_scene(TINY)
-    scene = scene._replace(bound=np.array([[-1.0, -0.8], [-0.1, 0.1], [1.15, 1.35]]))
+    small = np.array([[-1.0, -0.8], [-0.1, 0.1], [1.15, 1.35]])
+    scene = scene._replace(bound=small)
     cfg = small_cfg(device="cpu", frames=4, map_iters_first=5, map_iters=2, track_edge=4,
                     track_pixels=100, map_pixels=200)
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
@@ -1658,7 +1672,8 @@ def test_ray_exit_is_where_a_marched_ray_leaves_the_bound():
     """ray_exit against marching each ray in 0.1 mm steps until it leaves the box."""
     gen = torch.Generator().manual_seed(0)
     bound = torch.tensor([[-1.0, 2.0], [-0.5, 1.5], [0.0, 3.0]])
-    rays_o = torch.rand(20, 3, generator=gen) * (bound[:, 1] - bound[:, 0]) + bound[:, 0]
+    extent = bound[:, 1] - bound[:, 0]
+    rays_o = torch.rand(20, 3, generator=gen) * extent + bound[:, 0]
     rays_d = torch.randn(20, 3, generator=gen)
     rays_d[0] = torch.tensor([0.0, 0.0, 1.0])  # two components 0
     exit_depth = dfslam.ray_exit(rays_o, rays_d, bound)
@@ -2290,7 +2305,8 @@ def test_an_estimated_bound_prints_as_it_is_used_to_the_cm():
     scene = dfslam.prepare_scene(scene, cfg, log=lines.append)
     printed = lines[0].split("estimated ")[1].split(" from")[0]
     assert json.loads(printed) == scene.bound.tolist()
-    assert all(len(str(v).split(".")[-1]) <= 2 for v in np.ravel(json.loads(printed)))
+    digits = [len(str(v).split(".")[-1]) for v in np.ravel(json.loads(printed))]
+    assert max(digits) <= 2
     assert "never mapped" in lines[0]  # the warning says what a bound too small costs
 
 
@@ -3427,7 +3443,8 @@ def test_lm_step_refuses_what_it_cannot_solve_and_leaves_a_dead_component_still(
     assert step[2] == 0
     live = [0, 1, 3, 4, 5]
     H = J[:, live].T @ J[:, live]
-    expected = torch.linalg.solve(H + 1e-3 * torch.diag(H.diagonal()), -J[:, live].T @ r)
+    damped = H + 1e-3 * torch.diag(H.diagonal())
+    expected = torch.linalg.solve(damped, -J[:, live].T @ r)
     torch.testing.assert_close(step[live], expected)
 
 
@@ -3854,7 +3871,8 @@ def test_blending_two_poses_moves_along_the_line_and_turns_along_the_shortest_ar
     np.testing.assert_allclose(blend.blend_poses(A, B, 0.0), A, atol=1e-12)
     np.testing.assert_allclose(blend.blend_poses(A, B, 1.0), B, atol=1e-9)
     C = blend.blend_poses(A, B, 0.3)
-    np.testing.assert_allclose(C[:3, 3], 0.7 * A[:3, 3] + 0.3 * B[:3, 3], atol=1e-12)
+    between = 0.7 * A[:3, 3] + 0.3 * B[:3, 3]
+    np.testing.assert_allclose(C[:3, 3], between, atol=1e-12)
     angle = Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude()
     to_a = Rotation.from_matrix(A[:3, :3].T @ C[:3, :3]).magnitude()
     to_b = Rotation.from_matrix(C[:3, :3].T @ B[:3, :3]).magnitude()
@@ -4178,7 +4196,8 @@ def test_map_pt_keeps_the_runs_config_and_keyframes_so_load_map_rebuilds_a_non_d
     tracked = random_poses(rng, 3)
     refined = random_poses(rng, 2)
     path = str(tmp_path / "map.pt")
-    dfslam.save_map(path, cfg, dfslam.Run({}, model, tracked, {2: refined[1], 0: refined[0]}))
+    result = dfslam.Run({}, model, tracked, {2: refined[1], 0: refined[0]})
+    dfslam.save_map(path, cfg, result)
     loaded, cfg2, poses = reconstruct.load_map(path)
     assert cfg2 == cfg
     assert np.array_equal(poses, tracked)
@@ -4909,7 +4928,9 @@ def test_table_1s_depth_l1_is_the_mean_over_observed_views_of_every_pixels_error
                                                run.scene.K, ev, 0)
     assert same == 0 and kept == 4 and drawn > 4  # some drawn views were rejected
     empty = (np.zeros((0, 3)), np.zeros((0, 3), int))
-    none, _, _ = evaluate.mesh_depth_l1(empty, gt.full, gt.seen, gt.views, run.scene.K, ev, 0)
+    none, _, _ = evaluate.mesh_depth_l1(
+        empty, gt.full, gt.seen, gt.views, run.scene.K, ev, 0
+    )
 
     # The same 4 views again, by the same seed: their ground-truth depth, by hand.
     rng = np.random.default_rng(0)
@@ -5090,7 +5111,10 @@ def test_reconstructs_own_flags_change_its_mesh_voxel_and_views_over_scene_jsons
     dfslam.save_map(os.path.join(run_dir, "map.pt"), cfg, dfslam.Run({}, model, poses, {}))
 
     def no_surface(model, bound, voxel, chunk):
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+        verts = np.zeros((0, 3))
+        faces = np.zeros((0, 3), np.int64)
+        colours = np.zeros((0, 3), np.uint8)
+        return verts, faces, colours
 
     def grey(model, cfg, K, c2w, depth, v, u, gen, chunk):
         return torch.full((len(u), 3), 0.5), depth[v, u] + 0.01
@@ -5129,7 +5153,8 @@ def test_a_run_written_by_an_older_version_is_bad_input_naming_its_file(tmp_path
     assert len(err.strip().splitlines()) == 1
 
     model = dfslam.SceneModel(small_cfg(), [[-1.0, 1.0]] * 3)
-    dfslam.save_map(str(run / "map.pt"), small_cfg(), dfslam.Run({}, model, np.eye(4)[None], {}))
+    result = dfslam.Run({}, model, np.eye(4)[None], {})
+    dfslam.save_map(str(run / "map.pt"), small_cfg(), result)
     saved = torch.load(run / "map.pt", weights_only=True)
     saved["config"] = json.dumps({**json.loads(saved["config"]), "tracker": "lm"})
     del saved["keyframe_ids"]
@@ -5210,7 +5235,8 @@ def test_slow_tracking_recovers_a_perturbed_pose(tiny_run):
     T, loss, _ = dfslam.track(model, cfg, scene.K, colour, depth, start, g)
     assert isinstance(loss, float)
     assert (T - gt)[:3, 3].norm() < 3e-3
-    cos = ((T[:3, :3].T @ gt[:3, :3]).trace().item() - 1) / 2
+    relative = T[:3, :3].T @ gt[:3, :3]
+    cos = (relative.trace().item() - 1) / 2
     assert math.degrees(math.acos(min(1.0, cos))) < 0.3
 
 
@@ -5569,7 +5595,8 @@ def test_real_fr1_rpy_camera_depth_holes_and_settings(fr1_rpy):
 
     bound = np.array(scene.bound)  # from the three frames' depth at the ground-truth poses
     for pose in scene.poses:
-        assert ((bound[:, 0] < pose[:3, 3]) & (pose[:3, 3] < bound[:, 1])).all()
+        centre = pose[:3, 3]
+        assert ((bound[:, 0] < centre) & (centre < bound[:, 1])).all()
     assert (bound[:, 1] - bound[:, 0] < 8).all()  # the far readings (5.2 m) left out or near
 
 
