@@ -3093,7 +3093,6 @@ def test_the_tracker_is_adam_or_lm_and_the_warm_up_multiplies_either_ones_iterat
     lm = lm_tracker.LMConfig(lm_iters=3, warmup_frames=3, warmup_factor=5)
     assert [lm_tracker.frame_iters(lm, 3, n) for n in (1, 3, 4)] == [15, 15, 3]
     assert [lm_tracker.frame_iters(lm, 12, n) for n in (0, 2, 9)] == [12, 60, 12]
-    assert lm_tracker.KINECT_NOISE == KINECT
 
 
 def test_noise_weights_are_inverse_variances_of_mean_one_over_the_rays_kept():
@@ -3738,30 +3737,41 @@ def tiny_depths():
     return np.stack([iio.imread(os.path.join(TINY, "results", f)) for f in files])
 
 
-def test_the_ours_command_is_lm_tracking_with_our_mapping_and_says_so_in_config_json(
+def test_the_ours_command_is_lm_tracking_with_the_hidden_decoder_and_says_so_in_config_json(
         spy, tmp_path, capsys):
-    """data/ours.py: LM tracks (lm_tracker's settings), every mapping call gets map_holes (False
-    by default), config.json holds both tools' settings; --map-holes true maps as the paper,
-    the same bytes as data/lm_tracker.py, and so does the default on tiny, whose every pixel has
-    a depth."""
+    """data/ours.py: data/lm_tracker.py's run with --geo-hidden 64, the same bytes; config.json
+    holds that Config and both tools' settings; --map-holes false reaches every mapping call
+    (on tiny, whose every pixel has a depth, the same bytes); scene.json's geo_hidden and the
+    flag win over ours's default."""
     flags = ["--scene", TINY, "--frames", "5", "--map-iters-first", "5", "--map-iters", "1",
              "--device", "cpu", "--lm-iters", "2"]
-    assert lm_tracker.main([*flags, "--out", str(tmp_path / "lm")]) == 0
+    assert lm_tracker.main([*flags, "--out", str(tmp_path / "lm"), "--geo-hidden", "64"]) == 0
     steps = spy("track_lm", module=lm_tracker)
-    windows = spy("map_window")
     assert ours.main([*flags, "--out", str(tmp_path / "ours")]) == 0
     assert [c["iters"] for c in steps] == [2] * 4
-    assert windows and all(c["holes"] is False for c in windows)
     assert "ATE RMSE" in capsys.readouterr().out
-    tools = json.load(open(tmp_path / "ours" / "config.json"))["tools"]
-    assert tools["ours"] == {"map_holes": False}
-    assert tools["lm_tracker"]["lm_iters"] == 2
 
-    assert ours.main([*flags, "--out", str(tmp_path / "paper_map"), "--map-holes", "true"]) == 0
-    same = open(tmp_path / "lm" / "traj_est.txt").read()
-    assert open(tmp_path / "paper_map" / "traj_est.txt").read() == same
-    assert (dfslam.load_scene(TINY).depth_scale, (tiny_depths() == 0).sum()) == (6553.5, 0)
-    assert open(tmp_path / "ours" / "traj_est.txt").read() == same  # no ray lacks depth
+    def written(run, name):
+        return open(tmp_path / run / name).read()
+    assert written("ours", "traj_est.txt") == written("lm", "traj_est.txt")
+    config = json.loads(written("ours", "config.json"))
+    assert config["geo_hidden"] == 64
+    assert config["tools"]["ours"] == {"map_holes": True}
+    assert config["tools"]["lm_tracker"]["lm_iters"] == 2
+
+    windows = spy("map_window")
+    assert ours.main([*flags, "--out", str(tmp_path / "no_holes"), "--map-holes", "false"]) == 0
+    assert windows and all(c["holes"] is False for c in windows)
+    assert (tiny_depths() == 0).sum() == 0
+    assert written("no_holes", "traj_est.txt") == written("lm", "traj_est.txt")
+
+    assert ours.main([*flags, "--out", str(tmp_path / "linear"), "--geo-hidden", "0"]) == 0
+    linear = json.loads(written("linear", "config.json"))
+    assert linear["geo_hidden"] == 0
+    scene = copy_tiny(tmp_path / "s", 5, tiny_meta(config={**tiny_meta()["config"],
+                                                             "geo_hidden": 0}))
+    assert ours.main([*flags[2:], "--scene", str(scene), "--out", str(tmp_path / "sj")]) == 0
+    assert written("sj", "traj_est.txt") == written("linear", "traj_est.txt")
 
 
 def test_the_ours_command_takes_scene_json_tools_lists_every_flag_and_refuses_bad_input(
@@ -5389,7 +5399,9 @@ def test_tum_freiburg_camera_by_name_and_undistortion_by_the_lens_model(tmp_path
     assert meta["config"]["track_weights"] == {"sdf_centre": 6000.0}  # the authors' fr1 weight
     assert meta["config"]["track_iters"] == 15
     assert meta["config"]["map_iters"] == 30  # paper
-    assert meta["tools"] == {"evaluate": {"mesh_voxel": 0.01}}  # the authors' fr1 meshes
+    kinect = {"depth_noise": list(KINECT)}  # the sensor's, for our tracker only
+    assert meta["tools"] == {"evaluate": {"mesh_voxel": 0.01}, "lm_tracker": kinect}
+    assert prepare.KINECT_NOISE == KINECT
     assert "depth_noise" not in meta["config"]  # ours, not the paper's: data/lm_tracker.py
     assert len(list((tmp_path / "out" / "results").glob("frame*.png"))) == 1  # --frames 1
 

@@ -39,9 +39,6 @@ class LMConfig:
     warmup_factor: int = 5  # ours: the warm-up's multiple of lm_iters or track_iters
 
 
-KINECT_NOISE = (0.0012, 0.0019, 0.4)  # sigma = 1.2 mm + 1.9 mm (z/m - 0.4)^2, Nguyen et al. 2012
-
-
 def three_numbers(value):
     """value a tuple of three ints or floats: scene.json's tools may hold anything (0.001, a
     string, a list of two)."""

@@ -27,9 +27,9 @@ world). What it does:
   a camera that turns away soon leaves (fr1/rpy: 64 % of frame 36's surface lies outside it);
 - scene.json gets the camera and the paper's TUM settings (15 tracking / 30 mapping iterations),
   the authors' where the paper is silent, per camera where they differ (the SDF-centre weight of
-  the authors' one config for that camera's recordings);
-  our data/lm_tracker.py can weigh rays by the Kinect's depth noise (--depth-noise 0.0012 0.0019
-  0.4), not on by default.
+  the authors' one config for that camera's recordings); for a freiburg camera (a Kinect), also
+  the sensor's depth noise, which our tracker (data/lm_tracker.py, data/ours.py) weighs its rays
+  by ("tools": {"lm_tracker": {"depth_noise": ...}}; the paper's Adam does not read it).
 
 The lens's resampling is built once per sequence and frames are written on every core: the 723
 frames of fr1/rpy convert in 32 s on a 2-core AMD EPYC VM.
@@ -75,6 +75,7 @@ CONFIG = dict(
 )
 SDF_CENTRE = {"freiburg1": 6000.0, "freiburg2": 250.0, "freiburg3": 2000.0}
 MESH_VOXEL = {"freiburg2": 0.02}  # authors: fr2 meshes at 2 cm, the others at 1 cm
+KINECT_NOISE = (0.0012, 0.0019, 0.4)  # sigma = 1.2 mm + 1.9 mm (z/m - 0.4)^2, Nguyen et al. 2012
 
 
 class Camera(NamedTuple):
@@ -389,6 +390,8 @@ def convert(argv):
     fx, fy, cx, cy = camera.intrinsics
     intrinsics = dict(H=H, W=W, fx=fx, fy=fy, cx=cx, cy=cy, depth_scale=camera.depth_scale)
     tools = {"evaluate": {"mesh_voxel": MESH_VOXEL.get(camera.freiburg, 0.01)}}
+    if camera.freiburg:
+        tools["lm_tracker"] = {"depth_noise": list(KINECT_NOISE)}
     write_scene(args.dst, intrinsics, scene_config(camera.freiburg), sequence.stamps,
                 sequence.poses, bound, tools)
 
