@@ -1399,7 +1399,7 @@ def test_covisibility_points_span_the_authors_depth_range(tiny_model, spy):
     scene, cfg, model = tiny_model
     calls = spy("covisibility")
 
-    def no_mapping(model, cfg, K, frames, gen, *, iters, n_fixed):
+    def no_mapping(model, cfg, K, frames, gen, *, iters, n_fixed, holes=True):
         return torch.stack([f.c2w for f in frames]), 0.0
     spy("map_window", no_mapping)
     colour, depth = dfslam.read_frame(scene, 3)
@@ -1426,7 +1426,7 @@ def test_joint_pose_refinement_starts_once_more_than_joint_after_keyframes_exist
     scene, cfg, model = tiny_model
     colour, depth, T = tiny_frame(scene, 1)
 
-    def no_mapping(model, cfg, K, frames, gen, *, iters, n_fixed):
+    def no_mapping(model, cfg, K, frames, gen, *, iters, n_fixed, holes=True):
         return torch.stack([f.c2w for f in frames]), 0.0
     calls = spy("map_window", no_mapping)
     cfg = dataclasses.replace(cfg, joint_after=3)
@@ -1452,7 +1452,7 @@ def test_refined_window_poses_are_written_back_and_the_next_window_starts_from_t
 
     given = []  # the poses each window starts from, as map_window receives them
 
-    def refine(model, cfg, K, frames, gen, *, iters, n_fixed):
+    def refine(model, cfg, K, frames, gen, *, iters, n_fixed, holes=True):
         given.append([f.c2w[0, 3].item() for f in frames])
         return torch.stack([nudge @ f.c2w for f in frames]), 0.0  # 1 cm along world x
     spy("map_window", refine)
@@ -1803,7 +1803,8 @@ def fake_slam(spy, n, truth=None, tracker=None, **changes):
     T0 = torch.eye(4) if truth is None else truth[0]
     cfg = small_cfg(track_edge=0, **changes)
     steps = dfslam.slam(boundless_map(), cfg, (8.0, 8.0, 3.5, 3.5), frames, T0, None,
-                        n_frames=n, depth_scale=1000.0, tracker=tracker or dfslam.track)
+                        n_frames=n, depth_scale=1000.0, tracker=tracker or dfslam.track,
+                        mapper=dfslam.map_keyframe)
     return list(steps), tracked, mapped
 
 
@@ -1843,7 +1844,7 @@ def test_after_a_frame_it_could_not_track_the_loop_starts_without_a_velocity(spy
     frames = [full, full, full, blank, full, full]
     steps = list(dfslam.slam(boundless_map(), small_cfg(track_edge=0), (8.0, 8.0, 3.5, 3.5),
                              frames, truth[0], None, n_frames=6, depth_scale=1000.0,
-                             tracker=dfslam.track))
+                             tracker=dfslam.track, mapper=dfslam.map_keyframe))
     assert steps[3].untracked == "no depth"
     torch.testing.assert_close(steps[3].pose, truth[3], atol=1e-5, rtol=0)  # its guess
     starts = [c["T_init"] for c in calls]  # frames 1, 2, 4, 5
@@ -1869,7 +1870,7 @@ def test_a_frame_none_of_whose_drawn_rays_is_seen_is_out_of_bound_and_ends_the_v
     frames = [(torch.zeros(8, 8, 3), torch.ones(8, 8))] * 4
     steps = list(dfslam.slam(boundless_map(), small_cfg(track_edge=0), (8.0, 8.0, 3.5, 3.5),
                              frames, truth[0], None, n_frames=4, depth_scale=1000.0,
-                             tracker=dfslam.track))
+                             tracker=dfslam.track, mapper=dfslam.map_keyframe))
     assert [step.untracked for step in steps] == ["", "", "out of bound", ""]
     assert steps[2].track_loss is None
     torch.testing.assert_close(calls[2]["T_init"], steps[2].pose)  # frame 3: no velocity
@@ -1912,7 +1913,7 @@ def test_a_frame_without_depth_is_not_mapped_and_the_loop_goes_on(spy):
     cfg = small_cfg(map_every=4, track_edge=0)
     steps = list(dfslam.slam(boundless_map(), cfg, (8.0, 8.0, 3.5, 3.5), frames,
                              torch.eye(4), None, n_frames=5, depth_scale=1000.0,
-                             tracker=dfslam.track))
+                             tracker=dfslam.track, mapper=dfslam.map_keyframe))
     assert len(steps) == 5
     assert len(mapped) == 1  # frame 4 (the last) has no depth
     assert steps[4].track_loss is None
@@ -1923,7 +1924,7 @@ def test_a_frame_without_depth_is_not_mapped_and_the_loop_goes_on(spy):
 def slam_at_T0(calls):
     """slam standing in for the loop: every frame at T0 (recorded in calls), nothing tracked
     or mapped."""
-    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker, mapper):
         calls.append(T0)
         for _ in frames:
             yield dfslam.Step(T0, None, None, 0.0, 0.0)
@@ -1967,7 +1968,7 @@ def test_the_run_writes_each_frame_as_tracked_and_returns_the_keyframes_as_refin
     poses as the last window left them go to Run.keyframes, not to the trajectory."""
     scene, cfg, gt, moved = three_tiny_frames()
 
-    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker, mapper):
         yield dfslam.Step(gt[0], None, 0.1, 0.0, 0.0, {0: gt[0]})
         written = (tmp_path / "traj_est.txt").read_text().splitlines()
         assert len(written) == 1  # flushed before the next frame
@@ -2893,7 +2894,7 @@ def test_a_frame_without_depth_says_so_and_only_out_of_bound_frames_warn(spy, tm
     scene = dfslam.prepare_scene(scene, cfg, log=quiet)
 
     def loop(whys):
-        def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
+        def slam(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker, mapper):
             for why, _ in zip(whys, frames):
                 yield dfslam.Step(T0, None, None, 0.0, 0.0, None, why)
         return slam
@@ -3899,7 +3900,7 @@ def test_blend_reads_the_keyframes_refined_poses_from_map_pt_and_writes_traj_ble
     between its keyframes' corrections), its ATE into metrics.json beside the run's."""
     scene, cfg, gt, moved = three_tiny_frames()
 
-    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker):
+    def loop(model, cfg, K, frames, T0, gen, *, n_frames, depth_scale, tracker, mapper):
         yield dfslam.Step(gt[0], None, 0.1, 0.0, 0.0, {0: gt[0]})
         yield dfslam.Step(gt[1], 0.1, None, 0.0, 0.0)
         yield dfslam.Step(gt[2], 0.1, 0.1, 0.0, 0.0, {0: moved, 2: gt[2]})
@@ -4337,7 +4338,7 @@ def test_the_window_figure_shows_the_window_map_keyframe_chooses(tiny_model, spy
     assert len(w.window) == 3
     assert w.window[-1] == 3  # 2 co-visible + the last keyframe
 
-    def keep(model, cfg, K, frames, gen, *, iters, n_fixed):
+    def keep(model, cfg, K, frames, gen, *, iters, n_fixed, holes=True):
         return torch.stack([f.c2w for f in frames]), 0.0
     calls = spy("map_window", keep)
     dfslam.map_keyframe(model, cfg, scene.K, keyframes[:-1], keyframes[-1],
