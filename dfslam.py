@@ -186,8 +186,9 @@ class Config:
 # variable whatever the gradient's size (Kingma and Ba, ICLR 2015, Sec. 2.1): a twist on the right,
 # $\mathbf{T}_0 \exp(\xi^\wedge)$, moves the pose in the camera's axes, and a 2.5 cm move that lies
 # 1.8 cm along its largest world axis but 2.2 cm along its largest camera axis (frames 0-1 of
-# `data/hard1/traj.txt`) is within reach of ten 2 mm steps in the first and not the second. Our
-# Levenberg-Marquardt tracker (`data/lm_tracker.py`) steps such a twist: its steps are not Adam's.
+# harder room 1, the README's `data/make_tiny.py` command with R = 1) is within reach of ten
+# 2 mm steps in the first and not the second. Our Levenberg-Marquardt tracker
+# (`data/lm_tracker.py`) steps such a twist: its steps are not Adam's.
 #
 # A pixel $(u, v)$ casts a ray from the camera centre $\mathbf{o}$ along $\mathbf{d}$, and the
 # paper's samples on it are

@@ -1,11 +1,13 @@
 # SPDX-License-Identifier: MIT
-"""Ours, composed: the one configuration we recommend for the best accuracy a CPU gives per
-minute. Not DF-SLAM: dfslam.py's loop, with
+"""Ours, composed: the one configuration we recommend, the lowest mean ATE / the paper's on the
+design set (the README, "What ours buys"). Not DF-SLAM: dfslam.py's loop, with
 - our Levenberg-Marquardt tracker (data/lm_tracker.py), its rays weighed by the sensor's depth
-  noise where the scene's scene.json gives one (data/prepare_tum.py writes the Kinect's);
+  noise where the scene's scene.json gives one (data/prepare_tum.py writes the Kinect's for a
+  freiburg recording);
 - a hidden layer in the geometry decoder, 18 -> 64 -> 1 (dfslam.py's `geo_hidden`, the paper's
   words read as a hidden layer; the authors' code: one linear layer);
-- and the paper's mapping; `--map-holes false` switches on ours below, which is not part of it.
+- and the paper's mapping; `--map-holes false` switches to our mapping without depth-less rays
+  (below), which the recommended configuration leaves off.
 
     python data/ours.py --scene data/tiny
     python data/ours.py --scene data/tiny --geo-hidden 0        # the authors' linear decoder
@@ -41,7 +43,7 @@ import lm_tracker  # noqa: E402  (beside this file)
 # ## Mapping without the rays that have no depth (ours, not the default)
 #
 # The paper's colour term, Eq. (7), is a mean over every ray drawn, and mapping draws its rays
-# over the whole image: a ray whose pixel has no depth still meets the colour term, its samples
+# over the whole image (the authors' code): a ray whose pixel has no depth still meets the colour term, its samples
 # spread from the camera to where it leaves the bound and then drawn by the map's own weights
 # (`dfslam.sample_z_without_depth`, the authors' placement). No depth measures where such a ray
 # ends, so its colour error is fitted at whatever surface the young map puts there; on a
@@ -89,6 +91,8 @@ def main(argv=None):
         cfg, scene, out = dfslam.open_run({**unset, **args})
         lm = lm_tracker.settings(scene, lm_flags)
         ours = lm_tracker.tool_settings(OursConfig, "ours", scene, ours_flags)
+        dfslam.need(isinstance(ours.map_holes, bool),
+                    f"{scene.path}/scene.json's tools: ours's map_holes is true or false")
         tools = {"lm_tracker": dataclasses.asdict(lm), "ours": dataclasses.asdict(ours)}
         m = dfslam.run_and_save(cfg, scene, out, lm_tracker.make_tracker(lm), tools,
                                 mapper(ours))
