@@ -3778,7 +3778,8 @@ def test_the_ours_command_is_lm_tracking_with_the_hidden_decoder_and_says_so_in_
 def test_the_ours_command_takes_scene_json_tools_lists_every_flag_and_refuses_bad_input(
         tmp_path, capsys):
     """scene.json's tools "ours" sets map_holes (a flag overrides it); --help lists every flag
-    of the three settings; an unknown key exits 2 with one line naming the file."""
+    of the three settings; an unknown key, or a map_holes that is not a bool, exits 2 with one
+    line naming the file."""
     text = help_of(ours.main, capsys)
     for cls in (dfslam.Config, lm_tracker.LMConfig, ours.OursConfig):
         for f in dataclasses.fields(cls):
@@ -3791,6 +3792,10 @@ def test_the_ours_command_takes_scene_json_tools_lists_every_flag_and_refuses_ba
     assert ours.main(["--scene", bad, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "ours's settings: unknown key(s) ['holes']" in err and len(err.splitlines()) == 1
+    text = str(copy_tiny(tmp_path / "t", 3, tiny_meta(tools={"ours": {"map_holes": "false"}})))
+    assert ours.main(["--scene", text, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "ours's map_holes is true or false" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
 
 
