@@ -2306,7 +2306,8 @@ def test_an_estimated_bound_prints_as_it_is_used_to_the_cm():
     scene = dfslam.prepare_scene(scene, cfg, log=lines.append)
     printed = lines[0].split("estimated ")[1].split(" from")[0]
     assert json.loads(printed) == scene.bound.tolist()
-    digits = [len(str(v).split(".")[-1]) for v in np.ravel(json.loads(printed))]
+    values = np.ravel(json.loads(printed))
+    digits = [len(str(v).split(".")[-1]) for v in values]
     assert max(digits) <= 2
     assert "never mapped" in lines[0]  # the warning says what a bound too small costs
 
@@ -2426,7 +2427,8 @@ def test_the_alignment_of_a_planar_trajectory_is_a_rotation_not_a_reflection():
     """A ground robot's path lies in a plane: the fit's cross-covariance has rank 2, and the
     plain SVD answer U V^T is here a reflection, which the sign of det(U V^T) turns back."""
     t = np.linspace(0, 2 * np.pi, 40)
-    gt = np.stack([np.cos(t), 0.5 * np.sin(2 * t), np.zeros_like(t)], 1)  # the floor, z = 0
+    figure_eight = [np.cos(t), 0.5 * np.sin(2 * t), np.zeros_like(t)]
+    gt = np.stack(figure_eight, 1)  # the floor, z = 0
     R_est = Rotation.random(random_state=1).as_matrix()  # the estimate's own axes
     est = gt @ R_est.T + [0.3, -0.2, 0.0]
     mu_s = est.mean(0)
@@ -3699,7 +3701,8 @@ def test_every_mapping_call_takes_the_mappers_holes_and_tracking_never_sees_them
     mapping = [c for c in calls if c["weights"] == cfg.map_weights]
     tracking = [c for c in calls if c["weights"] == cfg.track_weights]
     assert [len(w["frames"]) for w in windows] == [1, 2, 3]  # frames 0, 2, 4
-    assert len(mapping) == 2 + 1 + 1 and len(tracking) == 4
+    assert len(mapping) == 2 + 1 + 1
+    assert len(tracking) == 4
     assert all(c["holes"] is holes for c in mapping)
     assert all(not c.get("holes", False) for c in tracking)
 
@@ -3746,7 +3749,8 @@ def test_the_ours_command_is_lm_tracking_with_the_hidden_decoder_and_says_so_in_
     flag win over ours's default."""
     flags = ["--scene", TINY, "--frames", "5", "--map-iters-first", "5", "--map-iters", "1",
              "--device", "cpu", "--lm-iters", "2"]
-    assert lm_tracker.main([*flags, "--out", str(tmp_path / "lm"), "--geo-hidden", "64"]) == 0
+    hidden = ["--out", str(tmp_path / "lm"), "--geo-hidden", "64"]
+    assert lm_tracker.main([*flags, *hidden]) == 0
     steps = spy("track_lm", module=lm_tracker)
     assert ours.main([*flags, "--out", str(tmp_path / "ours")]) == 0
     assert [c["iters"] for c in steps] == [2] * 4
@@ -3761,7 +3765,8 @@ def test_the_ours_command_is_lm_tracking_with_the_hidden_decoder_and_says_so_in_
     assert config["tools"]["lm_tracker"]["lm_iters"] == 2
 
     windows = spy("map_window")
-    assert ours.main([*flags, "--out", str(tmp_path / "no_holes"), "--map-holes", "false"]) == 0
+    no_holes = ["--out", str(tmp_path / "no_holes"), "--map-holes", "false"]
+    assert ours.main([*flags, *no_holes]) == 0
     assert windows and all(c["holes"] is False for c in windows)
     assert (tiny_depths() == 0).sum() == 0
     assert written("no_holes", "traj_est.txt") == written("lm", "traj_est.txt")
@@ -3769,8 +3774,8 @@ def test_the_ours_command_is_lm_tracking_with_the_hidden_decoder_and_says_so_in_
     assert ours.main([*flags, "--out", str(tmp_path / "linear"), "--geo-hidden", "0"]) == 0
     linear = json.loads(written("linear", "config.json"))
     assert linear["geo_hidden"] == 0
-    scene = copy_tiny(tmp_path / "s", 5, tiny_meta(config={**tiny_meta()["config"],
-                                                             "geo_hidden": 0}))
+    linear_config = {**tiny_meta()["config"], "geo_hidden": 0}
+    scene = copy_tiny(tmp_path / "s", 5, tiny_meta(config=linear_config))
     assert ours.main([*flags[2:], "--scene", str(scene), "--out", str(tmp_path / "sj")]) == 0
     assert written("sj", "traj_est.txt") == written("linear", "traj_est.txt")
 
@@ -3791,11 +3796,13 @@ def test_the_ours_command_takes_scene_json_tools_lists_every_flag_and_refuses_ba
     bad = str(copy_tiny(tmp_path / "s", 3, tiny_meta(tools={"ours": {"holes": 1}})))
     assert ours.main(["--scene", bad, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
-    assert "ours's settings: unknown key(s) ['holes']" in err and len(err.splitlines()) == 1
+    assert "ours's settings: unknown key(s) ['holes']" in err
+    assert len(err.splitlines()) == 1
     text = str(copy_tiny(tmp_path / "t", 3, tiny_meta(tools={"ours": {"map_holes": "false"}})))
     assert ours.main(["--scene", text, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
-    assert "ours's map_holes is true or false" in err and len(err.splitlines()) == 1
+    assert "ours's map_holes is true or false" in err
+    assert len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
 
 
@@ -3877,8 +3884,8 @@ def test_the_blend_holds_the_refined_keyframes_and_carries_the_frames_between():
     final = blend.blended_trajectory(tracked, shifted)
     for n in (3, 4, 5):
         np.testing.assert_allclose(final[n][:3, :3], tracked[n][:3, :3], atol=1e-12)
-        np.testing.assert_allclose(final[n][:3, 3], tracked[n][:3, 3] + (n - 2) / 4 * d,
-                                   atol=1e-12)
+        carried = tracked[n][:3, 3] + (n - 2) / 4 * d
+        np.testing.assert_allclose(final[n][:3, 3], carried, atol=1e-12)
 
 
 def test_blending_two_poses_moves_along_the_line_and_turns_along_the_shortest_arc():
@@ -4644,7 +4651,8 @@ def test_each_window_arrow_points_along_its_cameras_optical_axis(tiny_model):
     drawn = []
     for quiver in top.collections:
         if hasattr(quiver, "U"):
-            drawn += [[*xy, u, v] for xy, u, v in zip(quiver.get_offsets(), quiver.U, quiver.V)]
+            arrows = zip(quiver.get_offsets(), quiver.U, quiver.V)
+            drawn += [[*xy, u, v] for xy, u, v in arrows]
     expected = np.concatenate([w.centres[:, :2], w.forward[:, :2]], 1)
     assert np.allclose(sorted(map(list, expected)), sorted(drawn), atol=1e-6)
 
