@@ -485,22 +485,33 @@ def settings(scene, flags):
     return check(lm, f"{scene.path}/scene.json's tools and the flags: lm_tracker's settings")
 
 
-def main(argv=None):
-    ap = dfslam.build_parser("dfslam.py's loop with our Levenberg-Marquardt tracker.")
-    dfslam.add_flags(ap, LMConfig)
-    args = vars(ap.parse_args(argv))
-    flags = pop_fields(args, LMConfig)
+def run_tool(open_run, args, plug_ins):
+    """A tool's run: open_run(args) -> (Config, Scene, output folder), plug_ins(cfg, scene) ->
+    (tracker, mapper, the tools' settings), then dfslam's loop and files and its summary ->
+    the exit status: 2, with one line, on bad input."""
     try:
-        cfg, scene, out = dfslam.open_run(args)
-        lm = settings(scene, flags)
-        tools = {"lm_tracker": dataclasses.asdict(lm)}
-        m = dfslam.run_and_save(cfg, scene, out, make_tracker(lm), tools)
+        cfg, scene, out = open_run(args)
+        tracker, mapper, tools = plug_ins(cfg, scene)
+        m = dfslam.run_and_save(cfg, scene, out, tracker, tools, mapper)
     except dfslam.InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
     print(dfslam.summary(m, scene.name, out))
     return 0
+
+
+def main(argv=None):
+    ap = dfslam.build_parser("dfslam.py's loop with our Levenberg-Marquardt tracker.")
+    dfslam.add_flags(ap, LMConfig)
+    args = vars(ap.parse_args(argv))
+    flags = pop_fields(args, LMConfig)
+
+    def plug_ins(cfg, scene):
+        lm = settings(scene, flags)
+        tools = {"lm_tracker": dataclasses.asdict(lm)}
+        return make_tracker(lm), dfslam.map_keyframe, tools
+    return run_tool(dfslam.open_run, args, plug_ins)
 
 
 if __name__ == "__main__":

@@ -78,6 +78,14 @@ def mapper(ours):
 
 
 # %%
+def open_ours(args):
+    """dfslam.open_run with ours's CONFIG where neither scene.json's config nor a flag sets the
+    field -> the run's Config, Scene and output folder."""
+    scene = dfslam.load_scene(args["scene"])
+    unset = {k: v for k, v in CONFIG.items() if k not in scene.config}
+    return dfslam.open_run({**unset, **args})
+
+
 def main(argv=None):
     ap = dfslam.build_parser("dfslam.py's loop with ours: LM tracking, a hidden geometry layer.")
     dfslam.add_flags(ap, lm_tracker.LMConfig)
@@ -85,24 +93,15 @@ def main(argv=None):
     args = vars(ap.parse_args(argv))
     lm_flags = lm_tracker.pop_fields(args, lm_tracker.LMConfig)
     ours_flags = lm_tracker.pop_fields(args, OursConfig)
-    try:
-        scene = dfslam.load_scene(args["scene"])
-        unset = {k: v for k, v in CONFIG.items() if k not in scene.config}
-        cfg, scene, out = dfslam.open_run({**unset, **args})
+
+    def plug_ins(cfg, scene):
         lm = lm_tracker.settings(scene, lm_flags)
         ours = lm_tracker.tool_settings(OursConfig, "ours", scene, ours_flags)
         dfslam.need(isinstance(ours.map_holes, bool),
                     f"{scene.path}/scene.json's tools: ours's map_holes is true or false")
         tools = {"lm_tracker": dataclasses.asdict(lm), "ours": dataclasses.asdict(ours)}
-        m = dfslam.run_and_save(cfg, scene, out, lm_tracker.make_tracker(lm), tools,
-                                mapper(ours))
-    except dfslam.InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
-    print(dfslam.summary(m, scene.name, out))
-    return 0
-
+        return lm_tracker.make_tracker(lm), mapper(ours), tools
+    return lm_tracker.run_tool(open_ours, args, plug_ins)
 
 if __name__ == "__main__":
     sys.exit(main())
