@@ -19,7 +19,8 @@ from typing import NamedTuple
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
 import dfslam  # noqa: E402  (dfslam.py sits one folder up)
 
 
@@ -205,7 +206,9 @@ class Linearised(NamedTuple):
 
     def residuals(self):
         """All residuals, detached (R * (4 + S),), whose squares sum to Eq. (11)."""
-        return torch.cat([self.per_ray().reshape(-1), self.per_sample.reshape(-1)]).detach()
+        rays = self.per_ray().reshape(-1)
+        samples = self.per_sample.reshape(-1)
+        return torch.cat([rays, samples]).detach()
 
 
 def mean_scale(mask):
@@ -284,7 +287,8 @@ def jacobian(lin):
     the geometry grids gives each sample's ds/d(rho, phi) (6,), and a residual's geometric part
     is its derivative by the SDF (cheap: no grid lookup on the way) times those. What is left,
     the colour residuals' way through the appearance features, takes a pass each."""
-    grads = torch.autograd.grad(lin.sdf_grid.sum(), (lin.rho, lin.phi), retain_graph=True)
+    increments = (lin.rho, lin.phi)
+    grads = torch.autograd.grad(lin.sdf_grid.sum(), increments, retain_graph=True)
     per_sample_s = torch.cat(grads, -1)  # (R, S, 6)
 
     def through_sdf(r):  # sum over samples of dr/ds_i ds_i/dxi_i -> per sample (R, S, 6)
@@ -295,8 +299,9 @@ def jacobian(lin):
 
     rows = []
     for r in lin.colour.unbind(-1):  # (R,) each: through the features and the SDF
-        grads = torch.autograd.grad(r.sum(), (lin.rho, lin.phi), retain_graph=True)
-        rows.append((torch.cat(grads, -1) + through_sdf(r)).sum(1))  # (R, 6)
+        grads = torch.autograd.grad(r.sum(), increments, retain_graph=True)
+        both = torch.cat(grads, -1) + through_sdf(r)  # (R, S, 6)
+        rows.append(both.sum(1))  # (R, 6)
     rows.append(through_sdf(lin.depth).sum(1))  # depth's: through the SDF alone
     per_ray = torch.stack(rows, 1).reshape(-1, 6)  # (R * 4, 6)
     per_sample = through_sdf(lin.per_sample).reshape(-1, 6)  # (R * S, 6): a sample's own
@@ -322,7 +327,9 @@ def shortened(delta, max_trans, max_rot):
     """The step delta (6,) = (rho, phi), scaled down as a whole until it moves at most max_trans
     (m) and turns at most max_rot (rad): a fixed cap, so no step leaps where the map was never
     fitted."""
-    lengths = torch.stack([delta[:3].norm() / max_trans, delta[3:].norm() / max_rot])
+    move = delta[:3].norm() / max_trans
+    turn = delta[3:].norm() / max_rot
+    lengths = torch.stack([move, turn])
     return delta / lengths.max().clamp(min=1)
 
 
@@ -332,7 +339,8 @@ def draw_track_rays(cfg, colour, depth, frac, gen):
     frame (H, W, 3), (H, W) whose valid share there is frac, their measured rgb_m (R, 3) and
     depth_m (R,), and their samples' depths z_vals (R, S)."""
     e = cfg.track_edge // cfg.downscale
-    uv = dfslam.sample_pixels((depth > 0)[None], cfg.track_pixels, frac, gen, edge=e)[0]
+    has_depth = (depth > 0)[None]  # (1, H, W)
+    uv = dfslam.sample_pixels(has_depth, cfg.track_pixels, frac, gen, edge=e)[0]
     rgb_m = colour[uv[:, 1], uv[:, 0]]  # (R, 3)
     depth_m = depth[uv[:, 1], uv[:, 0]]  # (R,)
     z_vals = dfslam.sample_z(depth_m, n_strat=cfg.n_strat, n_surf=cfg.n_surf, far=cfg.strat_far,
@@ -353,7 +361,8 @@ def lm_steps(model, cfg, lm, K, colour, depth, T_init, gen, iters):
     (lm_max_trans, lm_max_rot) first, and refused when it cannot be solved."""
     H, W = depth.shape
     e = cfg.track_edge // cfg.downscale
-    frac = (depth[e:H - e, e:W - e] > 0).float().mean().item()
+    inner = depth[e:H - e, e:W - e]
+    frac = (inner > 0).float().mean().item()
     if not frac > 0:
         return
 
